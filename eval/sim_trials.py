@@ -3,6 +3,7 @@
     python -m eval.sim_trials --grasps gt   [--data DIR] --trials 2000
     python -m eval.sim_trials --grasps gsmr --workdir runs/gsmr [--data DIR] --trials 500
     python -m eval.sim_trials --benchmark --batch 8192          # GPU vs all-core CPU MuJoCo
+    python -m eval.sim_trials --backend cpu --grasps gt --trials 0   # no JAX device: CPU MuJoCo only
 
 Data: ``--data`` (a :mod:`sim.make_dataset` folder), else the default synthetic dataset
 if it is already built, else a small one built now (``--scenes``). Grasps come from a
@@ -18,7 +19,9 @@ grasp source (:data:`GRASP_SOURCES`; register more with :func:`register_source`)
 
 Then trials run batched in MJX (all local devices), a sample is re-run in CPU MuJoCo
 (``--cross-check``, all cores), a JSON goes to ``--out`` with every trial, and a picture
-strip (``--pictures``) shows successes and failures frame by frame.
+strip (``--pictures``) shows successes and failures frame by frame. ``--backend cpu``
+runs every trial in CPU MuJoCo instead (same model files, controller and verdict; all
+cores, or ``--cpu-procs``), for machines without an accelerator; there is no cross-check.
 """
 from __future__ import annotations
 
@@ -342,7 +345,7 @@ def picture_strip(variants, batch, cfg, rows, path: Path, n: int) -> str:
             frames, out = ct.render_trial(variants[int(batch.variant[k])], batch, k, cfg, steps)
             row = np.concatenate(frames, axis=1)[..., ::-1].copy()
             label = f"{r['image']} obj{r['target']} {r['category']}: {'SUCCESS' if r['success'] else 'FAIL'}" \
-                    f" (MJX), CPU {'success' if out['success'] else 'fail'}"
+                    f" (run), CPU re-run {'success' if out['success'] else 'fail'}"
             cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 2, cv2.LINE_AA)
             cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
             for j, nm in enumerate(names[:len(frames)]):
@@ -405,6 +408,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--trials", type=int, default=1000, help="trials to run (0 = all requests)")
     ap.add_argument("--gt-pose", default="image", choices=("image", "world"))
     ap.add_argument("--clutter", type=int, default=0, help="other scene objects in each trial's world")
+    ap.add_argument("--backend", default="mjx", choices=("mjx", "cpu"),
+                    help="mjx: batched on the JAX devices; cpu: every trial in CPU MuJoCo")
     ap.add_argument("--batch", type=int, default=4096, help="trials per jit call")
     ap.add_argument("--cross-check", type=int, default=128, help="trials re-run in CPU MuJoCo")
     ap.add_argument("--cpu-procs", type=int, default=None, help="CPU processes (default: all cores)")
@@ -425,7 +430,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     enable_compile_cache(args.compile_cache)
     if args.benchmark:
         return benchmark(args)
-    import jax
     rng = np.random.default_rng(args.seed)
     root = Path(args.data) if args.data else default_data_root(args.scenes)
     images = td.discover_images(root, None if args.split == "all" else args.split)
@@ -443,7 +447,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
           f"{sum(not r.skipped for r in records)} to run in {len(variants)} worlds")
     print(describe_trial(cfg))
     out, agree, t_run = None, None, 0.0
-    if batch is not None:
+    if batch is not None and args.backend == "cpu":
+        from sim import cpu_trials as ct
+        t0 = time.perf_counter()
+        out, rate = ct.run_cpu_trials(variants, batch, cfg, processes=args.cpu_procs)
+        t_run = time.perf_counter() - t0
+        print(f"CPU MuJoCo: {len(batch)} trials in {t_run:.1f} s ({rate:.0f} trials/s, "
+              f"{args.cpu_procs or os.cpu_count()} processes)")
+    elif batch is not None:
+        import jax
         ndev = len(jax.local_devices())
         t0 = time.perf_counter()
         out, _ = run_mjx(variants, batch, cfg, _chunk(len(batch), args.batch, ndev))
@@ -464,7 +476,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     print(note)
     result = {"grasps": args.grasps, "data": str(root), "split": args.split, "trial": describe_trial(cfg),
               "config": _jsonable(dataclasses.asdict(cfg)), "summary": summary, "cross_check": agree,
-              "times_s": {"requests": t_req, "build": t_build, "mjx": t_run}, "pictures": note, "trials": rows}
+              "backend": args.backend,
+              "times_s": {"requests": t_req, "build": t_build, "trials": t_run}, "pictures": note, "trials": rows}
     path = outdir / f"sim_trials_{args.grasps}.json"
     path.write_text(json.dumps(_jsonable(result), indent=1))
     print(f"wrote {path}")

@@ -175,3 +175,20 @@ def test_gsmr_source_matches_detections_and_counts_table_iii(dataset, monkeypatc
     tot = summary["total"]
     assert (tot["trials"], tot["detected"], tot["success"], tot["false_positives"]) == (len(ids), 1, 1, 1)
     assert "Table III" in text and "?" not in summary["per_category"]
+
+
+def test_cpu_backend_runs_the_whole_command_without_mjx(dataset, tmp_path):
+    """--backend cpu: every trial in CPU MuJoCo, the same report and JSON as MJX mode."""
+    import json
+    from eval import sim_trials as st
+    res = st.main(["--backend", "cpu", "--data", str(dataset), "--split", "all", "--trials", "4",
+                   "--cpu-procs", "1", "--pictures", "0", "--out", str(tmp_path)])
+    assert res["backend"] == "cpu" and res["cross_check"] is None
+    ran = [r for r in res["trials"] if not r["skipped"]]
+    assert ran and all(isinstance(r["success"], bool) for r in ran)
+    s = res["summary"]
+    assert s["stable_trials"] + s["unstable"] == len(ran)
+    assert s["label_quality"] == pytest.approx(sum(r["success"] for r in ran if not r["unstable"])
+                                               / s["stable_trials"])
+    saved = json.loads((tmp_path / "sim_trials_gt.json").read_text())
+    assert saved["backend"] == "cpu" and len(saved["trials"]) == len(res["trials"])
