@@ -280,10 +280,45 @@ def _chunk(n: int, batch: int, ndev: int) -> int:
     return max(ndev, min(c, batch))
 
 
-def run_mjx(variants, batch: tr.TrialBatch, cfg: tr.TrialConfig, chunk: int):
-    env = tr.GraspTrialEnv(variants[0].model, cfg)
-    runner = tr.TrialRunner(env, chunk=chunk)
-    return runner.run(batch), runner
+def group_config(cfg: tr.TrialConfig, group: td.TrialGroup) -> tr.TrialConfig:
+    return dataclasses.replace(cfg, layout=group.layout)
+
+
+def run_groups(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, backend: str, batch: int,
+               cpu_procs: int | None) -> list[dict[str, np.ndarray] | None]:
+    """Every group's trials on ``backend`` ("mjx": one jit per group, chunks of ``batch``
+    over all local devices; "cpu": CPU MuJoCo on ``cpu_procs`` processes)."""
+    outs = []
+    for g in groups:
+        if g.batch is None:
+            outs.append(None)
+            continue
+        gcfg = group_config(cfg, g)
+        if backend == "cpu":
+            from sim import cpu_trials as ct
+            outs.append(ct.run_cpu_trials(g.variants, g.batch, gcfg, processes=cpu_procs)[0])
+        else:
+            import jax
+            env = tr.GraspTrialEnv(g.variants[0].model, gcfg)
+            runner = tr.TrialRunner(env, chunk=_chunk(len(g.batch), batch, len(jax.local_devices())))
+            outs.append(runner.run(g.batch))
+    return outs
+
+
+def describe_groups(groups: Sequence[td.TrialGroup]) -> str:
+    parts = [f"{len(g.batch) if g.batch is not None else 0} trials in {g.layout.boxes}/{g.layout.capsules}/"
+             f"{g.layout.spheres}" for g in groups]
+    return f"{len(groups)} slot layout(s) (box/capsule/sphere slots per object): " + ", ".join(parts)
+
+
+def merged_rows(groups: Sequence[td.TrialGroup], outs: Sequence[dict | None], n: int) -> list[dict]:
+    """One row per request, in request order; ``group`` and ``trial`` locate its run."""
+    rows: list[dict | None] = [None] * n
+    for gi, (g, out) in enumerate(zip(groups, outs)):
+        for i, row in zip(g.requests, trial_rows(g.records, g.variants, out, g.batch)):
+            row["group"] = gi
+            rows[i] = row
+    return rows
 
 
 def trial_rows(records: Sequence[td.TrialRecord], variants, out: dict[str, np.ndarray] | None,
@@ -313,20 +348,32 @@ def trial_rows(records: Sequence[td.TrialRecord], variants, out: dict[str, np.nd
     return rows
 
 
-def cross_check(variants, batch, cfg, gpu_out, n: int, rng, processes: int | None):
+def cross_check(groups: Sequence[td.TrialGroup], outs: Sequence[dict | None], cfg: tr.TrialConfig, n: int,
+                rng: np.random.Generator, processes: int | None) -> dict:
+    """Re-run ``n`` trials (spread over the groups by size) in CPU MuJoCo; agreement of the
+    verdicts and the CPU trials/s (all chosen trials over the summed CPU time)."""
     from sim import cpu_trials as ct
-    idx = np.sort(rng.choice(len(batch), min(n, len(batch)), replace=False))
-    sub = batch.take(idx)
-    cpu_out, rate = ct.run_cpu_trials(variants, sub, cfg, processes=processes)
-    agree = ct.agreement({k: v[idx] for k, v in gpu_out.items()}, cpu_out)
-    for d in agree["disagreements"]:
-        d["trial"] = int(idx[d["trial"]])
-    agree["cpu_trials_per_s"] = rate
-    agree["cpu_processes"] = processes if processes is not None else os.cpu_count()
-    return agree
+    sizes = np.array([0 if g.batch is None else len(g.batch) for g in groups])
+    want = np.minimum(sizes, np.ceil(n * sizes / max(sizes.sum(), 1)).astype(int))
+    same, total, seconds, disagreements = 0.0, 0, 0.0, []
+    for gi, (g, out, k) in enumerate(zip(groups, outs, want)):
+        if k == 0:
+            continue
+        idx = np.sort(rng.choice(len(g.batch), k, replace=False))
+        cpu_out, rate = ct.run_cpu_trials(g.variants, g.batch.take(idx), group_config(cfg, g), processes=processes)
+        agree = ct.agreement({key: v[idx] for key, v in out.items()}, cpu_out)
+        for d in agree["disagreements"]:
+            d["trial"], d["group"] = int(idx[d["trial"]]), gi
+        same += agree["agreement"] * k
+        total += int(k)
+        seconds += k / rate
+        disagreements += agree["disagreements"]
+    return {"trials": total, "agreement": same / total if total else float("nan"),
+            "disagreements": disagreements, "cpu_trials_per_s": total / seconds if seconds else float("nan"),
+            "cpu_processes": processes if processes is not None else os.cpu_count()}
 
 
-def picture_strip(variants, batch, cfg, rows, path: Path, n: int) -> str:
+def picture_strip(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, rows, path: Path, n: int) -> str:
     """Render up to n successes and n failures (CPU MuJoCo) into one PNG; returns a note."""
     import cv2
     from sim import cpu_trials as ct
@@ -341,8 +388,9 @@ def picture_strip(variants, batch, cfg, rows, path: Path, n: int) -> str:
     strips = []
     try:
         for r in pick:
-            k = r["trial"]
-            frames, out = ct.render_trial(variants[int(batch.variant[k])], batch, k, cfg, steps)
+            k, g = r["trial"], groups[r["group"]]
+            frames, out = ct.render_trial(g.variants[int(g.batch.variant[k])], g.batch, k, group_config(cfg, g),
+                                          steps)
             row = np.concatenate(frames, axis=1)[..., ::-1].copy()
             label = f"{r['image']} obj{r['target']} {r['category']}: {'SUCCESS' if r['success'] else 'FAIL'}" \
                     f" (run), CPU re-run {'success' if out['success'] else 'fail'}"
@@ -411,6 +459,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--backend", default="mjx", choices=("mjx", "cpu"),
                     help="mjx: batched on the JAX devices; cpu: every trial in CPU MuJoCo")
     ap.add_argument("--batch", type=int, default=4096, help="trials per jit call")
+    ap.add_argument("--layout-groups", type=int, default=4,
+                    help="compiled slot layouts at most (trials grouped by the slots their worlds need); "
+                         "1 = every world padded to the largest")
     ap.add_argument("--cross-check", type=int, default=128, help="trials re-run in CPU MuJoCo")
     ap.add_argument("--cpu-procs", type=int, default=None, help="CPU processes (default: all cores)")
     ap.add_argument("--pictures", type=int, default=3, help="successes and failures drawn")
@@ -440,43 +491,39 @@ def main(argv: Sequence[str] | None = None) -> dict:
     cfg = apply_overrides(tr.default_config(), args.set)
     builder = td.TrialBuilder(cfg, td.BuildOptions(clutter=args.clutter))
     t0 = time.perf_counter()
-    variants, batch, records, layout = builder.build(requests)
-    cfg = dataclasses.replace(cfg, layout=layout)
+    groups = builder.build_groups(requests, args.layout_groups)
     t_build = time.perf_counter() - t0
+    n_run = sum(len(g.batch) for g in groups if g.batch is not None)
     print(f"data {root} ({args.split}): {len(images)} images, {len(requests)} trials requested, "
-          f"{sum(not r.skipped for r in records)} to run in {len(variants)} worlds")
+          f"{n_run} to run in {sum(len(g.variants) for g in groups)} worlds")
     print(describe_trial(cfg))
-    out, agree, t_run = None, None, 0.0
-    if batch is not None and args.backend == "cpu":
-        from sim import cpu_trials as ct
-        t0 = time.perf_counter()
-        out, rate = ct.run_cpu_trials(variants, batch, cfg, processes=args.cpu_procs)
-        t_run = time.perf_counter() - t0
-        print(f"CPU MuJoCo: {len(batch)} trials in {t_run:.1f} s ({rate:.0f} trials/s, "
-              f"{args.cpu_procs or os.cpu_count()} processes)")
-    elif batch is not None:
+    print(describe_groups(groups))
+    agree = None
+    t0 = time.perf_counter()
+    outs = run_groups(groups, cfg, args.backend, args.batch, args.cpu_procs)
+    t_run = time.perf_counter() - t0
+    if args.backend == "cpu":
+        print(f"CPU MuJoCo: {n_run} trials in {t_run:.1f} s ({n_run / max(t_run, 1e-9):.0f} trials/s, "
+              f"{args.cpu_procs or os.cpu_count()} processes, pool start-up included)")
+    elif n_run:
         import jax
-        ndev = len(jax.local_devices())
-        t0 = time.perf_counter()
-        out, _ = run_mjx(variants, batch, cfg, _chunk(len(batch), args.batch, ndev))
-        t_run = time.perf_counter() - t0
-        print(f"MJX: {len(batch)} trials on {ndev} {jax.default_backend()} device(s) in {t_run:.1f} s "
-              f"(compile included)")
+        print(f"MJX: {n_run} trials on {len(jax.local_devices())} {jax.default_backend()} device(s) in "
+              f"{t_run:.1f} s (compile included)")
         if args.cross_check > 0:
-            agree = cross_check(variants, batch, cfg, out, args.cross_check, rng, args.cpu_procs)
+            agree = cross_check(groups, outs, cfg, args.cross_check, rng, args.cpu_procs)
             print(f"CPU MuJoCo cross-check: {agree['agreement'] * 100:.1f} % of {agree['trials']} trials agree "
                   f"({len(agree['disagreements'])} differ; {agree['cpu_trials_per_s']:.0f} trials/s)")
-    rows = trial_rows(records, variants, out, batch)
+    rows = merged_rows(groups, outs, len(requests))
     text, summary = source.report(rows)
     print(text)
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
-    note = picture_strip(variants, batch, cfg, rows, outdir / f"sim_trials_{args.grasps}.png", args.pictures) \
-        if batch is not None and args.pictures > 0 else "no pictures"
+    note = picture_strip(groups, cfg, rows, outdir / f"sim_trials_{args.grasps}.png", args.pictures) \
+        if n_run and args.pictures > 0 else "no pictures"
     print(note)
     result = {"grasps": args.grasps, "data": str(root), "split": args.split, "trial": describe_trial(cfg),
-              "config": _jsonable(dataclasses.asdict(cfg)), "summary": summary, "cross_check": agree,
-              "backend": args.backend,
+              "config": _jsonable(dataclasses.asdict(cfg)), "layouts": [dataclasses.asdict(g.layout) for g in groups],
+              "summary": summary, "cross_check": agree, "backend": args.backend,
               "times_s": {"requests": t_req, "build": t_build, "trials": t_run}, "pictures": note, "trials": rows}
     path = outdir / f"sim_trials_{args.grasps}.json"
     path.write_text(json.dumps(_jsonable(result), indent=1))
@@ -495,51 +542,82 @@ def benchmark(args: argparse.Namespace) -> dict:
         raise SystemExit(f"{root}: no ground-truth grasps to benchmark with")
     requests = [requests[i] for i in rng.choice(len(requests), args.batch, replace=len(requests) < args.batch)]
     cfg = apply_overrides(tr.default_config(), args.set)
-    variants, batch, records, layout = td.TrialBuilder(cfg).build(requests)
-    cfg = dataclasses.replace(cfg, layout=layout)
-    if batch is None:
-        raise SystemExit("every benchmark request was skipped: " + records[0].skipped)
-    n = len(batch)
+    builder = td.TrialBuilder(cfg)
     ndev = len(jax.local_devices())
-    env = tr.GraspTrialEnv(variants[0].model, cfg)
-    runner = tr.TrialRunner(env, chunk=n)
-    tree = runner.put(batch)
-    t0 = time.perf_counter()
-    jax.block_until_ready(runner.run_device(tree))
-    t_first = time.perf_counter() - t0
-    times = []
-    for _ in range(2):
-        t0 = time.perf_counter()
-        res = jax.block_until_ready(runner.run_device(tree))
-        times.append(time.perf_counter() - t0)
-    gpu_rate = runner.chunk / min(times)
-    gpu_out = {k: np.asarray(v)[:n] for k, v in jax.device_get(res).items()}
+    runs = {}
+    for name, k in (("one layout", 1), (f"{args.layout_groups} layouts", args.layout_groups)):
+        groups = builder.build_groups(requests, k)
+        if all(g.batch is None for g in groups):
+            raise SystemExit("every benchmark request was skipped: " + groups[0].records[0].skipped)
+        runs[name] = (groups, *_time_groups(groups, cfg, ndev))
+        if k <= 1:
+            break
+    print(describe_trial(cfg))
+    for name, (groups, rate, first, outs) in runs.items():
+        print(f"MJX, {name} ({describe_groups(groups)}): {rate:,.0f} trials/s "
+              f"(compile + first calls {first:.0f} s)")
+    best = max(runs, key=lambda k: runs[k][1])
+    groups, gpu_rate, t_first, outs = runs[best]
     procs = args.cpu_procs if args.cpu_procs is not None else (os.cpu_count() or 1)
     n_cpu = args.cpu_trials or 48 * max(procs, 1)
-    agree = cross_check(variants, batch, cfg, gpu_out, n_cpu, rng, procs)
+    agree = cross_check(groups, outs, cfg, n_cpu, rng, procs)
     cpu_rate = agree["cpu_trials_per_s"]
     dev = jax.local_devices()[0]
+    success = np.concatenate([o["success"][~o["unstable"]] for o in outs if o is not None])
+    unstable = int(sum(o["unstable"].sum() for o in outs if o is not None))
+    n = sum(len(g.batch) for g in groups if g.batch is not None)
     summary = {
-        "device": f"{ndev} x {getattr(dev, 'device_kind', dev.platform)}", "batch": runner.chunk,
-        "mjx_trials_per_s": gpu_rate, "mjx_compile_and_first_call_s": t_first, "mjx_call_s": min(times),
-        "cpu_trials_per_s": cpu_rate, "cpu_processes": procs, "cpu_trials": agree["trials"],
+        "device": f"{ndev} x {getattr(dev, 'device_kind', dev.platform)}", "batch": n,
+        "mjx_trials_per_s": gpu_rate, "mjx_compile_and_first_call_s": t_first,
+        "mjx_by_layouts": {k: {"trials_per_s": v[1], "groups": describe_groups(v[0])} for k, v in runs.items()},
+        "mjx_used": best, "cpu_trials_per_s": cpu_rate, "cpu_processes": procs, "cpu_trials": agree["trials"],
         "ratio": gpu_rate / cpu_rate, "agreement": agree["agreement"],
         "disagreements": agree["disagreements"][:20], "trial": describe_trial(cfg),
-        "layout": dataclasses.asdict(layout), "worlds": len(variants),
-        "success_rate_mjx": float(np.mean(gpu_out["success"][~gpu_out["unstable"]])) if n else None,
-        "unstable_mjx": int(gpu_out["unstable"].sum()), "data": str(root)}
-    print(describe_trial(cfg))
-    print(f"MJX on {summary['device']}: {gpu_rate:,.0f} trials/s at batch {runner.chunk} "
-          f"({min(times):.2f} s per call; compile + first call {t_first:.0f} s)")
+        "layouts": [dataclasses.asdict(g.layout) for g in groups], "worlds": sum(len(g.variants) for g in groups),
+        "success_rate_mjx": float(np.mean(success)) if len(success) else None,
+        "unstable_mjx": unstable, "data": str(root)}
+    if len(runs) > 1:
+        rates = [v[1] for v in runs.values()]
+        summary["layout_grouping_speedup"] = rates[1] / rates[0]
+        print(f"layout grouping: {rates[1] / rates[0]:.2f}x the one-layout rate, same trials")
     print(f"CPU MuJoCo, {procs} processes: {cpu_rate:,.0f} trials/s on {agree['trials']} of the same trials")
-    print(f"ratio MJX / CPU: {gpu_rate / cpu_rate:.1f}x; MJX-CPU agreement {100 * agree['agreement']:.1f} % "
+    print(f"ratio MJX ({best}) / CPU: {gpu_rate / cpu_rate:.1f}x; MJX-CPU agreement {100 * agree['agreement']:.1f} % "
           f"({len(agree['disagreements'])} differ); MJX success {100 * (summary['success_rate_mjx'] or 0):.1f} %, "
-          f"unstable {summary['unstable_mjx']}")
+          f"unstable {unstable}")
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     (outdir / "sim_benchmark.json").write_text(json.dumps(_jsonable(summary), indent=1))
     print(f"wrote {outdir / 'sim_benchmark.json'}")
     return summary
+
+
+def _time_groups(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, ndev: int
+                 ) -> tuple[float, float, list[dict | None]]:
+    """(trials/s over all groups -- each group one full on-device chunk, the best of two
+    timed calls after a first call that compiles; the compile and first calls' seconds;
+    the outcomes)."""
+    import jax
+    best, first, outs = 0.0, 0.0, []
+    total = 0
+    for g in groups:
+        if g.batch is None:
+            outs.append(None)
+            continue
+        env = tr.GraspTrialEnv(g.variants[0].model, group_config(cfg, g))
+        runner = tr.TrialRunner(env, chunk=len(g.batch))
+        tree = runner.put(g.batch)
+        t0 = time.perf_counter()
+        jax.block_until_ready(runner.run_device(tree))
+        first += time.perf_counter() - t0
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(runner.run_device(tree))
+            times.append(time.perf_counter() - t0)
+        best += min(times)
+        total += len(g.batch)
+        outs.append({k: np.asarray(v)[:len(g.batch)] for k, v in jax.device_get(res).items()})
+    return total / best, first, outs
 
 
 def _jsonable(x: Any) -> Any:

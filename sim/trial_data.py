@@ -15,6 +15,7 @@ alone: such requests are skipped with a reason unless clutter holds its neighbou
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from typing import Any, Sequence
@@ -136,6 +137,56 @@ def _needed_layout(objs: Sequence[tw.TrialObject], base: tw.SlotLayout, max_obje
     return tw.SlotLayout(max_objects, need["box"], need["capsule"], need["sphere"])
 
 
+def layout_cost(layout: tw.SlotLayout) -> float:
+    """Relative MJX cost per step of a slot layout. MJX computes every candidate pair of
+    every slot, parked or not: each box slot meets both pads with the costly box-box test.
+    Weights from CPU MJX timings (12/6/2 slots: 3.4x the time of 4/4/2)."""
+    per_object = 3.0 * layout.boxes + 1.5 * layout.capsules + 0.5 * layout.spheres
+    return 4.0 + layout.max_objects * per_object
+
+
+def _union(a: tw.SlotLayout, b: tw.SlotLayout) -> tw.SlotLayout:
+    return tw.SlotLayout(max(a.max_objects, b.max_objects), max(a.boxes, b.boxes),
+                         max(a.capsules, b.capsules), max(a.spheres, b.spheres))
+
+
+def bucket_layouts(needs: dict[tw.SlotLayout, int], max_groups: int) -> dict[tw.SlotLayout, tw.SlotLayout]:
+    """``{needed layout: trials}`` -> ``{needed layout: compiled layout}`` with at most
+    ``max_groups`` compiled layouts: greedily merge the two groups whose union adds the
+    least total cost (trials x :func:`layout_cost`). Each compiled layout is one jit."""
+    groups = {k: (k, n) for k, n in needs.items()}           # key -> (layout, trials)
+    members = {k: [k] for k in needs}
+    while len(groups) > max(1, max_groups):
+        keys = list(groups)
+        best = None
+        for i, a in enumerate(keys):
+            for b in keys[i + 1:]:
+                (la, na), (lb, nb) = groups[a], groups[b]
+                u = _union(la, lb)
+                extra = (na + nb) * layout_cost(u) - na * layout_cost(la) - nb * layout_cost(lb)
+                if best is None or extra < best[0]:
+                    best = (extra, a, b, u)
+        _, a, b, u = best
+        groups[a] = (u, groups[a][1] + groups.pop(b)[1])
+        members[a] += members.pop(b)
+    return {m: groups[k][0] for k, ms in members.items() for m in ms}
+
+
+@dataclasses.dataclass
+class TrialGroup:
+    """Trials that share one compiled slot layout (one MJX jit).
+
+    ``requests[i]`` is the index, in the list given to :meth:`TrialBuilder.build_groups`,
+    of ``records[i]``; ``batch`` rows follow the records that were not skipped.
+    """
+
+    layout: tw.SlotLayout
+    requests: list[int]
+    variants: list[tw.Variant]
+    batch: "tr.TrialBatch | None"
+    records: list["TrialRecord"]
+
+
 @dataclasses.dataclass
 class TrialRecord:
     """One requested trial: what it is, and why it was skipped (if it was)."""
@@ -191,6 +242,45 @@ class TrialBuilder:
         if object_bottom_z(target) > TABLE_Z + SUPPORTED_TOL and len(world) < len(objs):
             return [], "target rests on another object (raise --clutter)"
         return world, ""
+
+    def build_groups(self, requests: Sequence[TrialRequest], max_groups: int = 4) -> list[TrialGroup]:
+        """Like :meth:`build`, but split by the slots each world needs into at most
+        ``max_groups`` layouts (:func:`bucket_layouts`), so a knife's world is not padded
+        to a bowl's twelve boxes. ``max_groups = 1``: one layout for all (:meth:`build`).
+        Requests that will be skipped join the first group (they only keep their reason)."""
+        floor = dataclasses.replace(self.options.layout, boxes=0, capsules=0, spheres=0)
+        need = []
+        for req in requests:
+            objs, why = self._world_objects(req)
+            need.append(None if why else _needed_layout(objs, floor, 1 + self.options.clutter))
+        counts: dict[tw.SlotLayout, int] = {}
+        for n in need:
+            if n is not None:
+                counts[n] = counts.get(n, 0) + 1
+        if max_groups <= 1 or not counts:
+            layout = self.options.layout if not counts else \
+                _union(self.options.layout, functools.reduce(_union, counts))
+            variants, batch, records, layout = self._build_with(requests, layout)
+            return [TrialGroup(layout, list(range(len(requests))), variants, batch, records)]
+        bucket = bucket_layouts(counts, max_groups)
+        order = sorted(set(bucket.values()), key=lambda l: -sum(n for k, n in counts.items() if bucket[k] == l))
+        members: dict[tw.SlotLayout, list[int]] = {l: [] for l in order}
+        for i, n in enumerate(need):
+            members[bucket[n] if n is not None else order[0]].append(i)
+        groups = []
+        for layout in order:
+            idx = members[layout]
+            variants, batch, records, layout = self._build_with([requests[i] for i in idx], layout)
+            groups.append(TrialGroup(layout, idx, variants, batch, records))
+        return groups
+
+    def _build_with(self, requests, layout):
+        saved = self.options
+        self.options = dataclasses.replace(saved, layout=layout)
+        try:
+            return self.build(requests)
+        finally:
+            self.options = saved
 
     def build(self, requests: Sequence[TrialRequest]
               ) -> tuple[list[tw.Variant], tr.TrialBatch | None, list[TrialRecord], tw.SlotLayout]:

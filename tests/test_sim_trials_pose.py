@@ -192,3 +192,38 @@ def test_cpu_backend_runs_the_whole_command_without_mjx(dataset, tmp_path):
                                                / s["stable_trials"])
     saved = json.loads((tmp_path / "sim_trials_gt.json").read_text())
     assert saved["backend"] == "cpu" and len(saved["trials"]) == len(res["trials"])
+
+
+def test_bucket_layouts_merges_the_cheapest_pair_first():
+    """Costs (4 + 3 box + 1.5 capsule + 0.5 sphere slots): A 12 boxes 40, B 1 box 2 capsules
+    10, C 1 sphere 4.5. Extra cost of a union x trials: A+B 1110, A+C 200, B+C 45 -> B, C."""
+    from sim import trial_data as td
+    from sim.trial_world import SlotLayout as L
+    a, b, c = L(1, 12, 0, 0), L(1, 1, 2, 0), L(1, 0, 0, 1)
+    assert td.layout_cost(a) == 40.0 and td.layout_cost(b) == 10.0 and td.layout_cost(c) == 4.5
+    got = td.bucket_layouts({a: 40, b: 30, c: 5}, 2)
+    assert got == {a: a, b: L(1, 1, 2, 1), c: L(1, 1, 2, 1)}
+    assert set(td.bucket_layouts({a: 40, b: 30, c: 5}, 1).values()) == {L(1, 12, 2, 1)}
+    assert td.bucket_layouts({a: 40, b: 30, c: 5}, 3) == {a: a, b: b, c: c}
+
+
+def test_build_groups_covers_every_request_once_with_fitting_layouts(dataset):
+    import argparse
+    from eval import sim_trials as st
+    from sim import trial_data as td
+    from sim import trials as tr
+    imgs = td.discover_images(dataset)
+    reqs = st.GRASP_SOURCES["gt"](argparse.Namespace(gt_pose="image")).requests(imgs, 40, np.random.default_rng(1))
+    builder = td.TrialBuilder(tr.default_config())
+    groups = builder.build_groups(reqs, 3)
+    assert 1 <= len(groups) <= 3
+    assert sorted(i for g in groups for i in g.requests) == list(range(len(reqs)))
+    for g in groups:
+        assert [r.request for r in g.records] == [reqs[i] for i in g.requests]
+        for v in g.variants:
+            for o in v.objects:
+                if o is not None and o.category != "parked":
+                    assert sum(p.type == "box" for p in o.geoms) <= g.layout.boxes
+                    assert sum(p.type == "capsule" for p in o.geoms) <= g.layout.capsules
+    one = builder.build_groups(reqs, 1)
+    assert len(one) == 1 and one[0].layout.boxes >= 12     # the old single padded template
