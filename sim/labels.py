@@ -44,7 +44,11 @@ class GripperParams:
 
     max_opening: float = 0.085
     margin: float = 0.008          # free space between object and each jaw when open
-    jaw_thickness: float = 0.005
+    # Where the trial's pads come down (sim.trials.TrialConfig.open_margin beyond the
+    # rectangle, sim.gripper.GripperConfig pad_thickness x pad_jaw) must be free too.
+    open_margin: float = 0.008
+    jaw_thickness: float = 0.010
+    pad_jaw: float = 0.022
     finger_depth: float = 0.03     # how far below the object top the pads may go
     jaw_range: tuple[float, float] = (0.015, 0.028)
     min_height: float = 0.004      # object top above the table needed to pinch it
@@ -99,13 +103,17 @@ def _seeds(ga: GeomArray, p: GripperParams):
     offs = p.angle_offsets
     turn = [(np.cos(off), np.sin(off)) for off in offs]      # scalar calls, as per seed before
 
-    def add_line(c, along, n, half_len):
+    def add_line(c, along, n, half_len, middle=False):
         n = np.asarray(n, np.float64) / math.hypot(n[0], n[1])
         k = max(1, int(round(2 * 0.9 * half_len / p.spacing)) + 1)
         s = np.linspace(-0.9, 0.9, k) if k > 1 else np.zeros(1)
         co, si = (np.array(v) for v in zip(*(turn[j % len(offs)] for j in range(k))))
         pts.append(np.asarray(c, np.float64)[None, :] + (s * half_len)[:, None] * along[None, :])
         dirs.append(np.stack([co * n[0] - si * n[1], si * n[0] + co * n[1]], -1))
+        if middle:      # every angle offset at the middle, square to the geom: a ring
+            co, si = (np.array(v) for v in zip(*turn))     # wall's radial pinches
+            pts.append(np.repeat(np.asarray(c, np.float64)[None, :], len(offs), 0))
+            dirs.append(np.stack([co * n[0] - si * n[1], si * n[0] + co * n[1]], -1))
 
     def add_round(c, radius):
         d, across, off = _ROUND_DIRS
@@ -133,7 +141,7 @@ def _seeds(ga: GeomArray, p: GripperParams):
                 na = math.hypot(a_xy[0], a_xy[1])
                 if na < 1e-6:
                     continue
-                add_line(c[:2], a_xy / na, r[:2, close], na * size[along])
+                add_line(c[:2], a_xy / na, r[:2, close], na * size[along], middle=True)
     if not pts:
         return np.zeros((0, 2)), np.zeros((0, 2))
     return np.concatenate(pts), np.concatenate(dirs)
@@ -166,28 +174,34 @@ def object_grasps(ga: GeomArray, geom_part: np.ndarray, instance_id: int, rng: n
         return empty
     hm = height_map(ga, p.step)
     w_max = p.max_opening - 2 * p.margin
-    clear_m = p.margin + p.jaw_thickness
+    clear_m = p.margin + p.open_margin + p.jaw_thickness
     k0 = int(np.ceil((w_max + clear_m) / p.step)) + 1
     k_n = 2 * k0 + 1
     u = (np.arange(k_n) - k0) * p.step
     jaw = rng.uniform(*p.jaw_range, size=s_n)
     perp = np.stack([-dirs[:, 1], dirs[:, 0]], -1)
-    offs = np.array([-0.5, 0.0, 0.5])
+    # Lines across the jaw: the rectangle's jaw edges and centre (the grasped interval),
+    # then the pads' own side edges (their clearance only).
+    across = np.stack([-0.5 * jaw, 0 * jaw, 0.5 * jaw, np.full(s_n, -0.5 * p.pad_jaw),
+                       np.full(s_n, 0.5 * p.pad_jaw)], 1)                       # [S, 5]
     xy = (seeds[:, None, None, :] + u[None, None, :, None] * dirs[:, None, None, :]
-          + (offs[None, :, None, None] * jaw[:, None, None, None]) * perp[:, None, None, :])
-    hit, top, bot, _ = hm.lookup(xy)                                          # [S, L, K]
+          + across[:, :, None, None] * perp[:, None, None, :])
+    hit, top, bot, _ = hm.lookup(xy)                                          # [S, 5, K]
+    busy = hit.any(1)
+    hit, top, bot = hit[:, :3], top[:, :3], bot[:, :3]
     occ = hit.any(1)
     idx = np.arange(k_n)
     free_left = np.where(~occ[:, :k0], idx[:k0], -1).max(1)
     free_right = np.where(~occ[:, k0 + 1:], idx[k0 + 1:], k_n).min(1)
     lo, hi = free_left + 1, free_right - 1
+    # Free of the object: the sweep of the closing pads up to the interval (jaw lines),
+    # and the footprint where the open pads come down (all lines).
+    sweep = int(np.ceil((p.margin + p.open_margin) / p.step))
     clear = int(np.ceil(clear_m / p.step))
     ok = occ[:, k0] & (lo - clear >= 0) & (hi + clear < k_n)
-    cum = np.concatenate([np.zeros((s_n, 1), np.int64), np.cumsum(occ, 1)], 1)    # cum[:, k] = sum occ[:, :k]
     rows = np.arange(s_n)
-    left_busy = cum[rows, np.clip(lo, 0, k_n)] - cum[rows, np.clip(lo - clear, 0, k_n)]
-    right_busy = cum[rows, np.clip(hi + 1 + clear, 0, k_n)] - cum[rows, np.clip(hi + 1, 0, k_n)]
-    ok &= (left_busy == 0) & (right_busy == 0)
+    ok &= (_count(occ, rows, lo - sweep, lo) == 0) & (_count(occ, rows, hi + 1, hi + 1 + sweep) == 0)
+    ok &= (_count(busy, rows, lo - clear, lo - sweep) == 0) & (_count(busy, rows, hi + 1 + sweep, hi + 1 + clear) == 0)
     ok &= _edge_thickness(hit, top, bot, lo, hi) >= p.min_thickness
     # Interval ends half way to the first free cell on each side (raster resolution).
     u_lo, u_hi = u[np.clip(lo, 0, k_n - 1)] - p.step / 2, u[np.clip(hi, 0, k_n - 1)] + p.step / 2
@@ -225,6 +239,13 @@ def object_grasps(ga: GeomArray, geom_part: np.ndarray, instance_id: int, rng: n
     axis = np.concatenate([dirs[sel], np.zeros((len(sel), 1))], -1)
     return Grasps3D(instance_id, centre, axis, opening[sel], jaw[sel], width[sel], top_z[sel],
                     bot_z[sel], grasp_z[sel], part)
+
+
+def _count(mask, rows, start, stop) -> np.ndarray:
+    """``[S]`` True cells of ``mask [S, K]`` in ``start:stop`` per row (clipped to the row)."""
+    k_n = mask.shape[1]
+    cum = np.concatenate([np.zeros((mask.shape[0], 1), np.int64), np.cumsum(mask, 1)], 1)
+    return cum[rows, np.clip(stop, 0, k_n)] - cum[rows, np.clip(start, 0, k_n)]
 
 
 def _edge_thickness(hit, top, bot, lo, hi, cells: int = 3) -> np.ndarray:
@@ -300,16 +321,15 @@ def _first_of_duplicates(centre_xy, dirs, ok, pos_tol: float = 0.002, ang_tol: f
     return keep
 
 
-def _antipodal(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperParams) -> np.ndarray:
-    """Parallel plates closing along ``dirs`` at ``grasp_z`` hold the object in equilibrium.
+def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperParams) -> dict:
+    """Where two plates closing along ``dirs`` at ``grasp_z`` first touch the object.
 
-    Each plate first touches the object's extreme points along the closing axis within
-    the plate (jaw length x pad height). Two contact forces balance only along the line
-    joining a left and a right contact, and plate friction holds that line if it is
-    within the friction cone of the closing axis: some pair of extreme points must be
-    offset (in the plate plane) by at most ``tan(cone) * width``. A round part touches at
-    tangent points straight across; a polygon touching with a vertex passes when the
-    opposite contact lies nearly across from it.
+    Rows: 3 positions across the jaw (-0.45, 0, 0.45 of it; row // 3) x 3 pad heights
+    (grasp_z - 4, + 0, + 4 mm). Returns ``t_first, t_last [N, 9]`` (first/last surface
+    crossing along the closing axis, +-inf for rows without the object), ``lo, hi [N]``
+    (each plate's first touch), ``left, right [N, 9]`` (rows within ``pad_compliance``
+    of it), ``pair [N, 9, 9]`` (left x right touching rows), ``dist [N, 9, 9]`` (in-plane
+    distance of the rows), ``good [N]`` (the object lies between the plates).
     """
     n = len(centre_xy)
     m = 21
@@ -348,9 +368,52 @@ def _antipodal(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperPa
     pos = np.stack([coords[None, :, 0] * jaw[:, None], np.broadcast_to(coords[None, :, 1], (n, 9))], -1)
     d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)         # [N, R, R]
     pair = left[:, :, None] & right[:, None, :]
+    return {"good": good, "t_first": t_first, "t_last": t_last, "lo": lo, "hi": hi, "left": left,
+            "right": right, "pair": pair, "dist": d}
+
+
+def _antipodal(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperParams) -> np.ndarray:
+    """Parallel plates closing along ``dirs`` at ``grasp_z`` hold the object in equilibrium.
+
+    Each plate first touches the object's extreme points along the closing axis within
+    the plate (jaw length x pad height). Two contact forces balance only along the line
+    joining a left and a right contact, and plate friction holds that line if it is
+    within the friction cone of the closing axis: some pair of extreme points must be
+    offset (in the plate plane) by at most ``tan(cone) * width``. A round part touches at
+    tangent points straight across; a polygon touching with a vertex passes when the
+    opposite contact lies nearly across from it. Each plate must also meet the object
+    squarely (:func:`_square_touch`).
+    """
+    c = _plate_contacts(ga, centre_xy, dirs, width, grasp_z, jaw, p)
+    lo, hi = c["lo"], c["hi"]
     tol = np.tan(p.friction_cone) * np.maximum(hi - lo, 0)[:, None, None] + 1e-6
-    good &= (pair & (d <= tol)).any((1, 2))
+    good = c["good"] & (c["pair"] & (c["dist"] <= tol)).any((1, 2))
+    good &= _square_touch(c["t_first"], lo, c["left"], jaw, p) & _square_touch(-c["t_last"], -hi, c["right"], jaw, p)
     return good
+
+
+def _square_touch(t_first, lo, touching, jaw, p: GripperParams) -> np.ndarray:
+    """``[N]`` the plate's first touch is not a pad edge on a convex, slanted surface.
+
+    ``t_first [N, 9]`` where the rows (3 across the jaw x 3 heights, across index =
+    row // 3) first meet the object along the closing axis, ``lo [N]`` the plate's first
+    touch, ``touching [N, 9]`` the rows within the pad compliance of it. A flat pad on
+    a convex surface touches where that surface faces the pad squarely, unless the
+    nearest point of the object in the pad's window lies on the window's side edge: a
+    part crossing the pad obliquely (a scissor loop closed on diagonally, a ring's
+    outer wall closed on off its axis). There the contact force follows the object's
+    slanted surface and squeezes the object out sideways once the slant exceeds the
+    friction cone. Passing: the middle rows touch; or both side edges meet the object
+    before the middle does (a concave pocket or two prongs around the pad: the object
+    cannot slide off sideways); or the surface between the touching edge and the middle
+    rises by at most ``tan(friction_cone)`` per unit across the jaw.
+    """
+    side = np.arange(t_first.shape[1]) // 3                                     # 0 -, 1 middle, 2 +
+    t_n, t_m, t_p = (t_first[:, side == k].min(1) for k in (0, 1, 2))         # +inf: no object
+    mid = touching[:, side == 1].any(1)
+    pocket = np.isfinite(t_n) & np.isfinite(t_p) & (t_n < t_m) & (t_p < t_m)
+    slope = (t_m - lo) / (0.45 * jaw)
+    return mid | pocket | (slope <= np.tan(p.friction_cone))
 
 
 # --------------------------------------------------------------------------- image

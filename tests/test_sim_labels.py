@@ -1,0 +1,85 @@
+"""Label rules of issue 5 (ground-truth grasps must lift their object in the trials).
+
+Each test builds a few primitives (or one seeded object) on the table and calls the
+3D labeller; no rendering, no physics.
+"""
+import numpy as np
+import pytest
+
+from sim.labels import GripperParams, _antipodal, _square_touch, object_grasps
+from sim.objects import make_object
+from sim.objects.primitives import aabb, axis_angle_quat, geom_array, quat_from_z
+
+
+def _capsule_x(y, r=0.006, half=0.05, yaw=0.0):
+    """A capsule lying on the table along direction ``yaw`` through (0, y)."""
+    d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    return "capsule", (r, half), (0.0, y, r), tuple(quat_from_z(d))
+
+
+def _grasps(geoms, seed=0):
+    types, sizes, pos, quats = zip(*geoms)
+    ga = geom_array(types, sizes, pos, quats)
+    return object_grasps(ga, np.zeros(len(ga), np.int64), 1, np.random.default_rng(seed)), ga
+
+
+def test_a_pad_square_on_a_capsule_holds_but_an_oblique_one_does_not():
+    # Issue 5 (scissor loops, ring chords): a pad meeting a part that crosses it
+    # obliquely touches with its side edge, where the part's surface is slanted.
+    _, ga = _grasps([_capsule_x(0.0)])
+    angles = np.radians([90.0, 90.0 + 45.0])                   # square, 45 deg off
+    dirs = np.stack([np.cos(angles), np.sin(angles)], -1)
+    width = 2 * 0.006 / np.abs(np.sin(angles)) + 0.002       # the capsule's chord + slack
+    ok = _antipodal(ga, np.zeros((2, 2)), dirs, width, np.full(2, 0.006), np.full(2, 0.022), GripperParams())
+    assert ok.tolist() == [True, False]
+
+
+def test_square_touch_by_hand():
+    # rows: 3 across the jaw (-, middle, +) x 3 heights; first touches in metres
+    p = GripperParams()
+    jaw = np.full(1, 0.02)                                   # 0.45 jaw = 9 mm
+
+    def touch(neg, mid, pos):
+        t = np.repeat(np.array([neg, mid, pos]) * 1e-3, 3)[None, :]
+        lo = t.min(1)
+        return bool(_square_touch(t, lo, t <= lo[:, None] + p.pad_compliance, jaw, p)[0])
+
+    assert touch(0.0, 5.0, 10.0)              # slope 5/9 < tan 30
+    assert not touch(0.0, 6.0, 12.0)          # slope 6/9 > tan 30: squeezed out
+    assert not touch(0.0, np.inf, np.inf)     # only the pad's edge on the object
+    assert touch(0.0, 8.0, 3.0)               # a pocket around the pad
+    assert touch(1.0, 0.0, 9.0)               # the middle touches
+
+
+def test_no_grasp_where_the_open_pads_would_come_down_on_the_object():
+    # Issue 5 (pliers): the trial opens the pads open_margin beyond the rectangle and
+    # they are jaw_thickness thick; a second handle there is under a pad.
+    p = GripperParams()
+    gap = 0.020                                      # free space between the handles
+    near, _ = _grasps([_capsule_x(0.0), _capsule_x(0.012 + gap)])
+    assert p.margin + p.open_margin < gap < p.margin + p.open_margin + p.jaw_thickness
+    # every grasp closes across both handles or along them, never across one alone
+    single = near.width < 0.02
+    across = np.abs(near.axis[:, 1]) > 0.9
+    assert not np.any(single & across)
+    far, _ = _grasps([_capsule_x(0.0), _capsule_x(0.012 + 0.04)])
+    assert np.sum((far.width < 0.02) & (np.abs(far.axis[:, 1]) > 0.9)) >= 10
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tape_rolls_get_radial_wall_pinches_and_no_chords(seed):
+    # Issue 5: chords across a ring off its axis (4-7 cm openings) all missed; the
+    # wall pinches across one wall, square to it, lift the roll.
+    obj = make_object("tape_roll", seed)
+    q = axis_angle_quat([0, 0, 1], 0.3 + seed)
+    lo, _ = aabb(obj.geom_array().transformed(np.zeros(3), q))
+    ga = obj.geom_array().transformed([0, 0, -lo[2]], q)
+    g = object_grasps(ga, np.zeros(len(ga), np.int64), 1, np.random.default_rng(seed))
+    assert len(g) >= 8
+    assert np.all(g.width < 0.03), g.width                   # chords were 4.2-6.8 cm wide
+    # the closing line passes near the ring's axis (radial within the angle offsets)
+    rel = -g.centre[:, :2]
+    offset = np.abs(rel[:, 0] * g.axis[:, 1] - rel[:, 1] * g.axis[:, 0])
+    radius = np.linalg.norm(g.centre[:, :2], axis=1)
+    assert np.all(offset <= np.sin(np.radians(20)) * radius + 1e-6)
+    assert np.sum(offset < 1e-3) >= 4                         # square to a wall
