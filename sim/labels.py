@@ -33,7 +33,8 @@ import math
 import numpy as np
 
 from jaxtog.geometry import corners_to_grasp, grasp_to_corners
-from sim.objects.primitives import BOX, CAPSULE, SPHERE, GeomArray, height_map, signed_distance
+from sim.objects.primitives import (BOX, CAPSULE, SPHERE, GeomArray, column_extent, height_map,
+                                    signed_distance)
 
 CORNER_DECIMALS = 3      # rectangle files carry 3 decimals; labels are checked as written
 
@@ -203,6 +204,8 @@ def object_grasps(ga: GeomArray, geom_part: np.ndarray, instance_id: int, rng: n
     ok &= (_count(occ, rows, lo - sweep, lo) == 0) & (_count(occ, rows, hi + 1, hi + 1 + sweep) == 0)
     ok &= (_count(busy, rows, lo - clear, lo - sweep) == 0) & (_count(busy, rows, hi + 1 + sweep, hi + 1 + clear) == 0)
     ok &= _edge_thickness(hit, top, bot, lo, hi) >= p.min_thickness
+    todo = np.nonzero(ok)[0]
+    ok[todo] &= _geom_edge_thickness(ga, xy[todo, :3], lo[todo], hi[todo]) >= p.min_thickness
     # Interval ends half way to the first free cell on each side (raster resolution).
     u_lo, u_hi = u[np.clip(lo, 0, k_n - 1)] - p.step / 2, u[np.clip(hi, 0, k_n - 1)] + p.step / 2
     width = u_hi - u_lo + p.step          # one cell of slack for rasterisation
@@ -261,6 +264,27 @@ def _edge_thickness(hit, top, bot, lo, hi, cells: int = 3) -> np.ndarray:
     left = (idx >= lo[:, None]) & (idx < lo[:, None] + cells) & (idx <= hi[:, None])
     right = (idx <= hi[:, None]) & (idx > hi[:, None] - cells) & (idx >= lo[:, None])
     return np.minimum(np.where(left, ext, 0.0).max(1), np.where(right, ext, 0.0).max(1))
+
+
+def _geom_edge_thickness(ga: GeomArray, xy, lo, hi, cells: int = 3) -> np.ndarray:
+    """``[S]`` like :func:`_edge_thickness`, but of single geoms: the thickest geom in the
+    first ``cells`` cells from each side (``xy [S, L, K, 2]`` the sample points).
+
+    Thin plates stacked (closed scissor blades, each 2.4 mm) look thick as a union, yet
+    each pad squeezes one plate's edge, which slips out of it like a single blade.
+    """
+    s_n, l_n, k_n, _ = xy.shape
+    if s_n == 0:
+        return np.zeros(0)
+    out = []
+    for first in (lo, hi - cells + 1):
+        cols = np.clip(first[:, None] + np.arange(cells)[None, :], 0, k_n - 1)        # [S, C]
+        inside = (cols >= lo[:, None]) & (cols <= hi[:, None])
+        pts = np.take_along_axis(xy, np.broadcast_to(cols[:, None, :, None], (s_n, l_n, cells, 2)), 2)
+        zlo, zhi = column_extent(ga, pts.reshape(-1, 2))
+        ext = np.nan_to_num(zhi - zlo, nan=0.0).max(-1).reshape(s_n, l_n, cells)
+        out.append(np.where(inside[:, None, :], ext, 0.0).max((1, 2)))
+    return np.minimum(*out)
 
 
 def _container_axes(ga: GeomArray, geom_part: np.ndarray) -> list[tuple[np.ndarray, float]]:

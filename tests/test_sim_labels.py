@@ -83,3 +83,16 @@ def test_tape_rolls_get_radial_wall_pinches_and_no_chords(seed):
     radius = np.linalg.norm(g.centre[:, :2], axis=1)
     assert np.all(offset <= np.sin(np.radians(20)) * radius + 1e-6)
     assert np.sum(offset < 1e-3) >= 4                         # square to a wall
+
+
+def test_stacked_thin_plates_get_no_grasps_across_them():
+    # Issue 5 (closed scissor blades): two 2.4 mm plates, one on the other and offset
+    # sideways, are 4.8 mm thick together, but each pad squeezes one plate's edge.
+    def plates(dy, half_z):
+        boxes = [("box", (0.04, 0.007, half_z), (0.0, s * dy, (2 + s) * half_z), (1.0, 0.0, 0.0, 0.0))
+                 for s in (1, -1)]                   # lower plate on the table, upper on it
+        return _grasps(boxes)[0]
+    stacked = plates(0.0015, 0.0012)
+    assert not np.any(np.abs(stacked.axis[:, 1]) > 0.9), "a grasp across the stacked blades"
+    thick = plates(0.0015, 0.003)
+    assert np.sum(np.abs(thick.axis[:, 1]) > 0.9) >= 5
