@@ -532,7 +532,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 def benchmark(args: argparse.Namespace) -> dict:
-    """MJX trials/s at ``--batch`` (compile excluded) vs CPU MuJoCo on all cores, same trials."""
+    """MJX trials/s at ``--batch`` (compile excluded), one padded layout and grouped by
+    layout (``--layout-groups``), vs CPU MuJoCo on all cores, same trials."""
     import jax
     rng = np.random.default_rng(args.seed)
     root = Path(args.data) if args.data else default_data_root(args.scenes)
@@ -545,13 +546,13 @@ def benchmark(args: argparse.Namespace) -> dict:
     builder = td.TrialBuilder(cfg)
     ndev = len(jax.local_devices())
     runs = {}
-    for name, k in (("one layout", 1), (f"{args.layout_groups} layouts", args.layout_groups)):
+    variants = [("one layout", 1)] + ([(f"<= {args.layout_groups} layouts", args.layout_groups)]
+                                      if args.layout_groups > 1 else [])
+    for name, k in variants:
         groups = builder.build_groups(requests, k)
         if all(g.batch is None for g in groups):
             raise SystemExit("every benchmark request was skipped: " + groups[0].records[0].skipped)
         runs[name] = (groups, *_time_groups(groups, cfg, ndev))
-        if k <= 1:
-            break
     print(describe_trial(cfg))
     for name, (groups, rate, first, outs) in runs.items():
         print(f"MJX, {name} ({describe_groups(groups)}): {rate:,.0f} trials/s "

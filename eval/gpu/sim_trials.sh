@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Issue 5 on the GPU machine. Two parts, each fits one call (they share the dataset and the
+# compile cache when the machine stays warm between them):
+#   bash eval/gpu/sim_trials.sh gsmr [SCENES] [GSMR_STEPS] [CONFIG] [MAX_TRAIN_SECONDS] [PRESENTATIONS]
+#       build scenes, train GSMR-CNN image-wise, then Table III (its grasps executed in MJX)
+#   bash eval/gpu/sim_trials.sh gt [SCENES] [GT_TRIALS] [BENCH_BATCH]
+#       label quality of N ground-truth grasps, then MJX vs 16-core CPU MuJoCo trials/s
+# Writes JSONs, pictures and logs to $OUT (or ./gpu_out).
+set -uo pipefail
+MODE=${1:-gt}; SCENES=${2:-2000}
+OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+quiet() { grep -vE "cuda_timer|Delay kernel|warp|EGL"; }
+DATA=/tmp/syn$SCENES
+t0=$(date +%s)
+[ -f "$DATA/COMPLETE" ] || python -m sim.make_dataset --out "$DATA" --scenes "$SCENES" --seed 0 --workers 16 \
+    --no-progress 2>&1 | quiet | tail -3
+echo "[dataset: $SCENES scenes at $(( $(date +%s) - t0 )) s]"
+if [ "$MODE" = gsmr ]; then
+  STEPS=${3:-1500}; CONFIG=${4:-quick}; MAXS=${5:-200}; PRES=${6:-400}
+  WD=/tmp/runs/gsmr_${CONFIG}_image
+  python -m train.gsmr --config "$CONFIG" --split image --data "$DATA" --workdir "$WD" --steps "$STEPS" \
+      --set train.max_train_seconds=$MAXS --no-progress 2>&1 | quiet | tail -6
+  echo "[trained at $(( $(date +%s) - t0 )) s]"
+  python -m eval.sim_trials --grasps gsmr --workdir "$WD" --data "$DATA" --trials "$PRES" --layout-groups 2 \
+      --cpu-procs 16 --out "$OUT/gsmr" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -45
+  echo "[table III done at $(( $(date +%s) - t0 )) s]"
+else
+  GT=${3:-4000}; BB=${4:-8192}
+  python -m eval.sim_trials --grasps gt --data "$DATA" --trials "$GT" --cpu-procs 16 --cross-check 256 \
+      --out "$OUT/gt" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -45
+  echo "[label quality done at $(( $(date +%s) - t0 )) s]"
+  python -m eval.sim_trials --benchmark --data "$DATA" --batch "$BB" --cpu-procs 16 --out "$OUT/bench" \
+      --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -12
+  echo "[benchmark done at $(( $(date +%s) - t0 )) s]"
+fi
