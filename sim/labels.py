@@ -33,6 +33,7 @@ import math
 import numpy as np
 
 from jaxtog.geometry import corners_to_grasp, grasp_to_corners
+from sim.gripper import GripperConfig
 from sim.objects.primitives import (BOX, CAPSULE, SPHERE, GeomArray, column_extent, height_map,
                                     signed_distance)
 
@@ -47,9 +48,9 @@ class GripperParams:
     margin: float = 0.008          # free space between object and each jaw when open
     # Where the trial's pads come down (sim.trials.TrialConfig.open_margin beyond the
     # rectangle, sim.gripper.GripperConfig pad_thickness x pad_jaw) must be free too.
-    open_margin: float = 0.008
-    jaw_thickness: float = 0.010
-    pad_jaw: float = 0.022
+    open_margin: float = 0.008     # == TrialConfig.open_margin (tests/test_sim_labels.py)
+    jaw_thickness: float = GripperConfig.pad_thickness
+    pad_jaw: float = GripperConfig.pad_jaw
     finger_depth: float = 0.03     # how far below the object top the pads may go
     jaw_range: tuple[float, float] = (0.015, 0.028)
     min_height: float = 0.004      # object top above the table needed to pinch it

@@ -96,3 +96,13 @@ def test_stacked_thin_plates_get_no_grasps_across_them():
     assert not np.any(np.abs(stacked.axis[:, 1]) > 0.9), "a grasp across the stacked blades"
     thick = plates(0.0015, 0.003)
     assert np.sum(np.abs(thick.axis[:, 1]) > 0.9) >= 5
+
+
+def test_label_gripper_matches_the_trial_gripper():
+    """The labeller checks the footprint where the trial's open pads come down: its pad
+    size and opening margin must be the trial's."""
+    from sim import labels
+    from sim import trials as tr
+    p, cfg = labels.GripperParams(), tr.default_config()
+    assert p.open_margin == cfg.open_margin
+    assert (p.jaw_thickness, p.pad_jaw) == (cfg.gripper.pad_thickness, cfg.gripper.pad_jaw)
