@@ -21,7 +21,8 @@ Then trials run batched in MJX (all local devices), a sample is re-run in CPU Mu
 (``--cross-check``, all cores), a JSON goes to ``--out`` with every trial, and a picture
 strip (``--pictures``) shows successes and failures frame by frame. ``--backend cpu``
 runs every trial in CPU MuJoCo instead (same model files, controller and verdict; all
-cores, or ``--cpu-procs``), for machines without an accelerator; there is no cross-check.
+cores, or ``--cpu-procs``); there is no cross-check. The default ``--backend auto`` picks
+MJX when JAX sees an accelerator and CPU MuJoCo otherwise.
 """
 from __future__ import annotations
 
@@ -273,7 +274,17 @@ def default_data_root(scenes: int) -> Path:
     return default_data.default_dataset(scenes=scenes)
 
 
-def _chunk(n: int, batch: int, ndev: int) -> int:
+# XLA:CPU (jax 0.10.2, 2 cores) stalled -- every thread idle, no result -- running a
+# 512-world chunk of the trial rollout twice in a row, while 256 ran; MJX on the CPU
+# backend therefore runs at most this many worlds per call.
+CPU_MAX_CHUNK = 256
+
+
+def _chunk(n: int, batch: int, ndev: int, platform: str = "gpu") -> int:
+    """Trials per jit call: the next power of two >= n, at most ``batch`` (and at most
+    :data:`CPU_MAX_CHUNK` on the CPU backend), at least one per device."""
+    if platform == "cpu":
+        batch = min(batch, CPU_MAX_CHUNK)
     c = 1
     while c < min(n, batch):
         c *= 2
@@ -300,7 +311,8 @@ def run_groups(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, backend: st
         else:
             import jax
             env = tr.GraspTrialEnv(g.variants[0].model, gcfg)
-            runner = tr.TrialRunner(env, chunk=_chunk(len(g.batch), batch, len(jax.local_devices())))
+            runner = tr.TrialRunner(env, chunk=_chunk(len(g.batch), batch, len(jax.local_devices()),
+                                                      jax.default_backend()))
             outs.append(runner.run(g.batch))
     return outs
 
@@ -456,8 +468,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--trials", type=int, default=1000, help="trials to run (0 = all requests)")
     ap.add_argument("--gt-pose", default="image", choices=("image", "world"))
     ap.add_argument("--clutter", type=int, default=0, help="other scene objects in each trial's world")
-    ap.add_argument("--backend", default="mjx", choices=("mjx", "cpu"),
-                    help="mjx: batched on the JAX devices; cpu: every trial in CPU MuJoCo")
+    ap.add_argument("--backend", default="auto", choices=("auto", "mjx", "cpu"),
+                    help="mjx: batched on the JAX devices; cpu: every trial in CPU MuJoCo; "
+                         "auto: mjx when JAX sees an accelerator, else cpu")
     ap.add_argument("--batch", type=int, default=4096, help="trials per jit call")
     ap.add_argument("--layout-groups", type=int, default=4,
                     help="compiled slot layouts at most (trials grouped by the slots their worlds need); "
@@ -481,6 +494,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     enable_compile_cache(args.compile_cache)
     if args.benchmark:
         return benchmark(args)
+    if args.backend == "auto":
+        import jax
+        args.backend = "cpu" if jax.default_backend() == "cpu" else "mjx"
     rng = np.random.default_rng(args.seed)
     root = Path(args.data) if args.data else default_data_root(args.scenes)
     images = td.discover_images(root, None if args.split == "all" else args.split)
@@ -497,7 +513,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     print(f"data {root} ({args.split}): {len(images)} images, {len(requests)} trials requested, "
           f"{n_run} to run in {sum(len(g.variants) for g in groups)} worlds")
     print(describe_trial(cfg))
-    print(describe_groups(groups))
+    print(f"backend {args.backend}; " + describe_groups(groups))
     agree = None
     t0 = time.perf_counter()
     outs = run_groups(groups, cfg, args.backend, args.batch, args.cpu_procs)
@@ -604,6 +620,9 @@ def _time_groups(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, ndev: int
         if g.batch is None:
             outs.append(None)
             continue
+        if jax.default_backend() == "cpu" and len(g.batch) > CPU_MAX_CHUNK:
+            raise SystemExit(f"--benchmark on the CPU backend: a group of {len(g.batch)} trials is over "
+                             f"{CPU_MAX_CHUNK} per call (see CPU_MAX_CHUNK); use a smaller --batch")
         env = tr.GraspTrialEnv(g.variants[0].model, group_config(cfg, g))
         runner = tr.TrialRunner(env, chunk=len(g.batch))
         tree = runner.put(g.batch)

@@ -227,3 +227,10 @@ def test_build_groups_covers_every_request_once_with_fitting_layouts(dataset):
                     assert sum(p.type == "capsule" for p in o.geoms) <= g.layout.capsules
     one = builder.build_groups(reqs, 1)
     assert len(one) == 1 and one[0].layout.boxes >= 12     # the old single padded template
+
+
+def test_chunk_is_the_next_power_of_two_capped_on_the_cpu_backend():
+    from eval import sim_trials as st
+    assert st._chunk(3, 4096, 1) == 4 and st._chunk(1000, 4096, 1, "gpu") == 1024
+    assert st._chunk(9000, 4096, 1) == 4096 and st._chunk(1, 4096, 8) == 8
+    assert st._chunk(1000, 4096, 1, "cpu") == st.CPU_MAX_CHUNK == 256
