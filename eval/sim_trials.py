@@ -171,7 +171,8 @@ class GSMRSource(GraspSource):
         if not args.workdir:
             raise SystemExit("--grasps gsmr needs --workdir (a train.gsmr run folder)")
         from jaxtog.predict import GSMRPredictor
-        self.predictor = GSMRPredictor.from_workdir(args.workdir)
+        self.predictor = GSMRPredictor.from_workdir(args.workdir,
+                                                    score_threshold=getattr(args, "score_threshold", None))
         self.presentations: list[dict] = []
 
     @staticmethod
@@ -466,6 +467,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--split", default="validation_0", help="data_split/<name>.txt; 'all' = every image")
     ap.add_argument("--workdir", default=None, help="train.gsmr run folder (--grasps gsmr)")
     ap.add_argument("--trials", type=int, default=1000, help="trials to run (0 = all requests)")
+    ap.add_argument("--score-threshold", type=float, default=None,
+                    help="--grasps gsmr: detection score threshold (default: the model config's)")
     ap.add_argument("--gt-pose", default="image", choices=("image", "world"))
     ap.add_argument("--clutter", type=int, default=0, help="other scene objects in each trial's world")
     ap.add_argument("--backend", default="auto", choices=("auto", "mjx", "cpu"),
