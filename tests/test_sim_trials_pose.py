@@ -164,8 +164,14 @@ def test_gsmr_source_matches_detections_and_counts_table_iii(dataset, monkeypatc
     # instance 0: found; instance 1: the top detection is instance 0 (false positive);
     # the rest: nothing detected
     answers = [(boxes[0], grasp), (boxes[0], grasp)] + [(None, None)] * (len(ids) - 2)
-    monkeypatch.setattr(jp.GSMRPredictor, "from_workdir", classmethod(lambda cls, wd: _StubPredictor(answers)))
-    src = st.GRASP_SOURCES["gsmr"](argparse.Namespace(workdir="unused"))
+    seen = {}
+
+    def from_workdir(cls, wd, **kw):
+        seen.update(kw)
+        return _StubPredictor(answers)
+    monkeypatch.setattr(jp.GSMRPredictor, "from_workdir", classmethod(from_workdir))
+    src = st.GRASP_SOURCES["gsmr"](argparse.Namespace(workdir="unused", score_threshold=0.4))
+    assert seen == {"score_threshold": 0.4}
     reqs = src.requests([img], 0, np.random.default_rng(0))
     assert [p["detected"] for p in src.presentations] == [True] + [False] * (len(ids) - 1)
     assert [p["false_positive"] for p in src.presentations] == [False, True] + [False] * (len(ids) - 2)
