@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 5 on the GPU machine. Two parts, each fits one call (they share the dataset and the
 # compile cache when the machine stays warm between them):
-#   bash eval/gpu/sim_trials.sh gsmr [SCENES] [GSMR_STEPS] [CONFIG] [MAX_TRAIN_SECONDS] [PRESENTATIONS]
+#   bash eval/gpu/sim_trials.sh gsmr [SCENES] [GSMR_STEPS] [CONFIG] [MAX_TRAIN_SECONDS] [PRESENTATIONS] [SCORE_THRESHOLD]
 #       build scenes, train GSMR-CNN image-wise, then Table III (its grasps executed in MJX)
 #   bash eval/gpu/sim_trials.sh gt [SCENES] [GT_TRIALS] [BENCH_BATCH]
 #       label quality of N ground-truth grasps, then MJX vs 16-core CPU MuJoCo trials/s
@@ -19,11 +19,12 @@ t0=$(date +%s)
 echo "[dataset: $SCENES scenes at $(( $(date +%s) - t0 )) s]"
 if [ "$MODE" = gsmr ]; then
   STEPS=${3:-1500}; CONFIG=${4:-quick}; MAXS=${5:-200}; PRES=${6:-400}
+  THR=${7:+--score-threshold $7}   # default: the model config's detection threshold
   WD=/tmp/runs/gsmr_${CONFIG}_image
   python -m train.gsmr --config "$CONFIG" --split image --data "$DATA" --workdir "$WD" --steps "$STEPS" \
       --set train.max_train_seconds=$MAXS --no-progress 2>&1 | quiet | tail -6
   echo "[trained at $(( $(date +%s) - t0 )) s]"
-  python -m eval.sim_trials --grasps gsmr --workdir "$WD" --data "$DATA" --trials "$PRES" --layout-groups 2 \
+  python -m eval.sim_trials --grasps gsmr --workdir "$WD" --data "$DATA" --trials "$PRES" --layout-groups 2 $THR \
       --cpu-procs 16 --out "$OUT/gsmr" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -45
   echo "[table III done at $(( $(date +%s) - t0 )) s]"
 else
