@@ -565,9 +565,9 @@ def benchmark(args: argparse.Namespace) -> dict:
     builder = td.TrialBuilder(cfg)
     ndev = len(jax.local_devices())
     runs = {}
-    variants = [("one layout", 1)] + ([(f"<= {args.layout_groups} layouts", args.layout_groups)]
-                                      if args.layout_groups > 1 else [])
-    for name, k in variants:
+    modes = [("one layout", 1)] + ([(f"<= {args.layout_groups} layouts", args.layout_groups)]
+                                   if args.layout_groups > 1 else [])
+    for name, k in modes:
         groups = builder.build_groups(requests, k)
         if all(g.batch is None for g in groups):
             raise SystemExit("every benchmark request was skipped: " + groups[0].records[0].skipped)

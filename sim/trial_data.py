@@ -15,7 +15,6 @@ alone: such requests are skipped with a reason unless clutter holds its neighbou
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 from pathlib import Path
 from typing import Any, Sequence
@@ -258,9 +257,7 @@ class TrialBuilder:
             if n is not None:
                 counts[n] = counts.get(n, 0) + 1
         if max_groups <= 1 or not counts:
-            layout = self.options.layout if not counts else \
-                _union(self.options.layout, functools.reduce(_union, counts))
-            variants, batch, records, layout = self._build_with(requests, layout)
+            variants, batch, records, layout = self.build(requests)
             return [TrialGroup(layout, list(range(len(requests))), variants, batch, records)]
         bucket = bucket_layouts(counts, max_groups)
         order = sorted(set(bucket.values()), key=lambda l: -sum(n for k, n in counts.items() if bucket[k] == l))
@@ -270,21 +267,15 @@ class TrialBuilder:
         groups = []
         for layout in order:
             idx = members[layout]
-            variants, batch, records, layout = self._build_with([requests[i] for i in idx], layout)
+            variants, batch, records, layout = self.build([requests[i] for i in idx], layout)
             groups.append(TrialGroup(layout, idx, variants, batch, records))
         return groups
 
-    def _build_with(self, requests, layout):
-        saved = self.options
-        self.options = dataclasses.replace(saved, layout=layout)
-        try:
-            return self.build(requests)
-        finally:
-            self.options = saved
-
-    def build(self, requests: Sequence[TrialRequest]
+    def build(self, requests: Sequence[TrialRequest], layout: tw.SlotLayout | None = None
               ) -> tuple[list[tw.Variant], tr.TrialBatch | None, list[TrialRecord], tw.SlotLayout]:
-        """Compile the variants the requests need; skipped requests keep a reason."""
+        """Compile the variants the requests need; skipped requests keep a reason.
+        ``layout``: the smallest template (default ``options.layout``), grown if an object
+        needs more slots."""
         records: list[TrialRecord] = []
         worlds: dict[tuple, list[tw.TrialObject]] = {}
         slot: dict[tuple, int] = {}
@@ -305,7 +296,7 @@ class TrialBuilder:
                     rec.variant = slot[key]
             records.append(rec)
         all_objs = [o for objs in worlds.values() for o in objs]
-        layout = _needed_layout(all_objs, self.options.layout, 1 + self.options.clutter)
+        layout = _needed_layout(all_objs, layout or self.options.layout, 1 + self.options.clutter)
         cfg = dataclasses.replace(self.cfg, layout=layout)
         variants = [tw.compile_variant(objs, TABLE_Z, layout, cfg.gripper, cfg.physics)
                     for objs in worlds.values()]
