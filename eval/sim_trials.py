@@ -201,12 +201,16 @@ class GSMRSource(GraspSource):
             pairs = [pairs[i] for i in np.sort(rng.choice(len(pairs), n, replace=False))]
         from sim.scene import load_scene
         reqs = []
+        cached: dict[str, tuple] = {}                 # pairs come grouped by image
         for img, target in pairs:
-            cats = {o.instance_id: o.category for o in load_scene(img.path("scene", "json")).objects}
-            scene = read_rgb(img.path("rgb", "png"))
-            ids, boxes = self._instances(img)
-            ref = self._other_view(img)
-            ref_inst = read_label_image(ref.path("seg_mask_instances_combi", "png"), "instance mask")
+            if img.key not in cached:
+                cached.clear()
+                ref = self._other_view(img)
+                cached[img.key] = (
+                    {o.instance_id: o.category for o in load_scene(img.path("scene", "json")).objects},
+                    read_rgb(img.path("rgb", "png")), *self._instances(img), ref,
+                    read_label_image(ref.path("seg_mask_instances_combi", "png"), "instance mask"))
+            cats, scene, ids, boxes, ref, ref_inst = cached[img.key]
             mask = ref_inst == target
             if not mask.any():                      # hidden in the other view: same view
                 ref, mask = img, read_label_image(img.path("seg_mask_instances_combi", "png")) == target
