@@ -12,7 +12,8 @@ Labels are made in 3D first, once per scene, then projected into every view:
    jaw thickness).
 3. At the pad height the two plates must hold the object: their first contacts (the
    extreme points along the closing axis) must lie nearly across from each other,
-   within the friction cone (see :func:`_antipodal`).
+   within the friction cone (see :func:`_antipodal`), and thin round rods are not
+   pinched far apart (:func:`_rod_pinch_ok`: scissor loops closed on diagonally).
 4. The rectangle (opening = width + 2 margin, jaw = h) is projected into the image at
    the object's top height; where an oblique view shows the object's sides under a jaw,
    :func:`fit_to_mask` widens it to the visible run of the object plus the margin.
@@ -65,6 +66,9 @@ class GripperParams:
                                    # edge-on (3 mm blades) slip out of the pads
     max_chord_offset: float = 0.015  # closing line to a round container's axis: further off,
                                      # the pads meet the walls at a slant and squeeze it out
+    thin_rod_radius: float = 0.0045  # rounded parts this thin (scissor loops, shafts) ...
+    max_rod_span: float = 0.040      # ... are pinched between both plates only this far apart
+                                     # (see :func:`_rod_pinch_ok`)
 
 
 @dataclasses.dataclass
@@ -354,7 +358,8 @@ def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: Grip
     crossing along the closing axis, +-inf for rows without the object), ``lo, hi [N]``
     (each plate's first touch), ``left, right [N, 9]`` (rows within ``pad_compliance``
     of it), ``pair [N, 9, 9]`` (left x right touching rows), ``dist [N, 9, 9]`` (in-plane
-    distance of the rows), ``good [N]`` (the object lies between the plates).
+    distance of the rows), ``good [N]`` (the object lies between the plates), ``geom_lo,
+    geom_hi [N]`` (the geom each plate first touches).
     """
     n = len(centre_xy)
     m = 21
@@ -367,7 +372,8 @@ def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: Grip
           + (a[None, :, None, None, None] * jaw[:, None, None, None, None]) * perp[:, None, None, None, :])
     z = np.broadcast_to((grasp_z[:, None, None, None] + dz[None, None, :, None]), (n, 3, 3, m))
     q = np.concatenate([np.broadcast_to(xy, (n, 3, 3, m, 2)), z[..., None]], -1)
-    sdf = signed_distance(ga, q.reshape(-1, 3)).min(-1).reshape(n, 9, m)
+    per_geom = signed_distance(ga, q.reshape(-1, 3)).reshape(n, 9, m, -1)
+    sdf, geom = per_geom.min(-1), per_geom.argmin(-1)
     inside = sdf < 0
     rows_in = inside.any(-1)                                                     # [N, R]
     first = np.where(rows_in, np.argmax(inside, -1), 1)
@@ -387,6 +393,10 @@ def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: Grip
     t_first = np.where(rows_in, crossing(first - 1, first), np.inf)
     t_last = np.where(rows_in, crossing(last + 1, last), -np.inf)
     lo, hi = t_first.min(1), t_last.max(1)
+    rows = np.arange(n)
+    row_lo, row_hi = t_first.argmin(1), t_last.argmax(1)
+    geom_lo = geom[rows, row_lo, first[rows, row_lo]]
+    geom_hi = geom[rows, row_hi, last[rows, row_hi]]
     left = t_first <= lo[:, None] + p.pad_compliance                            # rows touching each plate
     right = t_last >= hi[:, None] - p.pad_compliance
     coords = np.stack(np.meshgrid(a, dz, indexing="ij"), -1).reshape(9, 2)      # (across fraction, dz)
@@ -394,7 +404,7 @@ def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: Grip
     d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)         # [N, R, R]
     pair = left[:, :, None] & right[:, None, :]
     return {"good": good, "t_first": t_first, "t_last": t_last, "lo": lo, "hi": hi, "left": left,
-            "right": right, "pair": pair, "dist": d}
+            "right": right, "pair": pair, "dist": d, "geom_lo": geom_lo, "geom_hi": geom_hi}
 
 
 def _antipodal(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperParams) -> np.ndarray:
@@ -407,14 +417,37 @@ def _antipodal(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperPa
     offset (in the plate plane) by at most ``tan(cone) * width``. A round part touches at
     tangent points straight across; a polygon touching with a vertex passes when the
     opposite contact lies nearly across from it. Each plate must also meet the object
-    squarely (:func:`_square_touch`).
+    squarely (:func:`_square_touch`), and thin rods must not be pinched far apart
+    (:func:`_rod_pinch_ok`).
     """
     c = _plate_contacts(ga, centre_xy, dirs, width, grasp_z, jaw, p)
     lo, hi = c["lo"], c["hi"]
     tol = np.tan(p.friction_cone) * np.maximum(hi - lo, 0)[:, None, None] + 1e-6
     good = c["good"] & (c["pair"] & (c["dist"] <= tol)).any((1, 2))
     good &= _square_touch(c["t_first"], lo, c["left"], jaw, p) & _square_touch(-c["t_last"], -hi, c["right"], jaw, p)
+    good &= _rod_pinch_ok(ga, c["geom_lo"], c["geom_hi"], hi - lo, p)
     return good
+
+
+def _rod_pinch_ok(ga: GeomArray, geom_lo, geom_hi, span, p: GripperParams) -> np.ndarray:
+    """``[N]`` False where both plates first touch thin round rods (capsules or spheres
+    of radius <= ``thin_rod_radius``) more than ``max_rod_span`` apart.
+
+    A plate on a round rod meets it on one tangent line whose normal always passes
+    through the rod's axis, so turning the object about the jaw axis (pitch) changes no
+    normal force: only friction holds that turn. Across two rods far apart (a scissors'
+    finger loops closed on diagonally, 4-6 cm) the held object pitches while lifted and
+    shaken, the rod low on one pad slides to the pad's lower edge and the object drops
+    out; this happens in the trials even without gravity. Rods pinched close together
+    (pliers handles, 3-4 cm, 5.5-8 mm thick) and flat faces (their normal forces shift
+    across the face against a turn) hold.
+    """
+    g_lo, g_hi = np.asarray(geom_lo, np.int64), np.asarray(geom_hi, np.int64)
+
+    def thin_rod(g):
+        return np.isin(ga.types[g], (CAPSULE, SPHERE)) & (ga.size[g, 0] <= p.thin_rod_radius)
+
+    return ~(thin_rod(g_lo) & thin_rod(g_hi) & (np.asarray(span) > p.max_rod_span))
 
 
 def _square_touch(t_first, lo, touching, jaw, p: GripperParams) -> np.ndarray:

@@ -6,9 +6,9 @@ Each test builds a few primitives (or one seeded object) on the table and calls 
 import numpy as np
 import pytest
 
-from sim.labels import GripperParams, _antipodal, _square_touch, object_grasps
+from sim.labels import GripperParams, _antipodal, _plate_contacts, _rod_pinch_ok, _square_touch, object_grasps
 from sim.objects import make_object
-from sim.objects.primitives import aabb, axis_angle_quat, geom_array, quat_from_z
+from sim.objects.primitives import CAPSULE, aabb, axis_angle_quat, geom_array, quat_from_z
 
 
 def _capsule_x(y, r=0.006, half=0.05, yaw=0.0):
@@ -106,3 +106,50 @@ def test_label_gripper_matches_the_trial_gripper():
     p, cfg = labels.GripperParams(), tr.default_config()
     assert p.open_margin == cfg.open_margin
     assert (p.jaw_thickness, p.pad_jaw) == (cfg.gripper.pad_thickness, cfg.gripper.pad_jaw)
+
+
+def _h_frame(gap, r):
+    """Two rods along x, ``gap`` apart (axis to axis), joined by a crossbar along y at x = 0."""
+    bar = ("capsule", (r, gap / 2), (0.0, gap / 2, r), tuple(quat_from_z([0.0, 1.0, 0.0])))
+    return [_capsule_x(0.0, r=r), _capsule_x(gap, r=r), bar]
+
+
+def test_thin_rods_are_not_pinched_far_apart():
+    # Scissors: closing diagonally across both finger loops puts each plate on a 3-4 mm
+    # rod 4-6 cm from the other; nothing but friction stops the object pitching, and it
+    # dropped out in the trials. A frame of 4.4 mm rods loses its grasps across both
+    # rods (4.5 cm apart) to the rule alone; 4.8 mm rods keep them.
+    def across_both(r, p=GripperParams()):
+        g = object_grasps(_grasps(_h_frame(0.045, r))[1], np.zeros(3, np.int64), 1, np.random.default_rng(0), p)
+        return int(np.sum((g.width > 0.045) & (np.abs(g.axis[:, 1]) > 0.9)))
+
+    p = GripperParams()
+    assert p.thin_rod_radius < 0.0048 and p.max_rod_span < 0.045
+    assert across_both(0.0044) == 0
+    assert across_both(0.0044, GripperParams(max_rod_span=1.0)) >= 2     # only this rule
+    assert across_both(0.0048) >= 2
+
+
+def test_rod_pinch_rule_by_hand():
+    _, ga = _grasps(_h_frame(0.045, 0.0035) + [_capsule_x(0.1, r=0.006)])    # geoms 0-2 thin, 3 thick
+    p = GripperParams()
+    ok = _rod_pinch_ok(ga, np.array([0, 0, 0, 3]), np.array([1, 1, 2, 1]), np.array([0.052, 0.038, 0.052, 0.052]), p)
+    assert ok.tolist() == [False, True, False, True]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_scissors_keep_grasps_but_none_from_loop_to_loop(seed):
+    obj = make_object("scissors", seed)
+    lo, _ = aabb(obj.geom_array())
+    ga = obj.geom_array().transformed([0, 0, -lo[2]], np.array([1.0, 0, 0, 0]))
+    parts = np.concatenate([np.full(len(pt.geoms), i) for i, pt in enumerate(obj.parts)])
+
+    def loop_to_loop(p):
+        g = object_grasps(ga, parts, 1, np.random.default_rng(seed), p)
+        c = _plate_contacts(ga, g.centre[:, :2], g.axis[:, :2], g.width, g.grasp_z, g.jaw, p)
+        rods = (ga.types[c["geom_lo"]] == CAPSULE) & (ga.types[c["geom_hi"]] == CAPSULE)
+        return len(g), int(np.sum(rods & (c["hi"] - c["lo"] > 0.04)))
+
+    n, bad = loop_to_loop(GripperParams())
+    assert n >= 4 and bad == 0                               # blades' root and pivot kept
+    assert loop_to_loop(GripperParams(max_rod_span=1.0))[1] >= 1  # what the rule removes
