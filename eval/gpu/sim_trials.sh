@@ -5,6 +5,8 @@
 #       build scenes, train GSMR-CNN image-wise, then Table III (its grasps executed in MJX)
 #   bash eval/gpu/sim_trials.sh gt [SCENES] [GT_TRIALS] [BENCH_BATCH]
 #       label quality of N ground-truth grasps, then MJX vs 16-core CPU MuJoCo trials/s
+#   bash eval/gpu/sim_trials.sh bench [SCENES] [BENCH_BATCH]
+#       only the benchmark (its JSON also holds the MJX success of the ground-truth trials)
 # Writes JSONs, pictures and logs to $OUT (or ./gpu_out).
 set -uo pipefail
 MODE=${1:-gt}; SCENES=${2:-2000}
@@ -27,6 +29,10 @@ if [ "$MODE" = gsmr ]; then
   python -m eval.sim_trials --grasps gsmr --workdir "$WD" --data "$DATA" --trials "$PRES" --layout-groups 2 $THR \
       --cpu-procs 16 --out "$OUT/gsmr" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -45
   echo "[table III done at $(( $(date +%s) - t0 )) s]"
+elif [ "$MODE" = bench ]; then
+  python -m eval.sim_trials --benchmark --data "$DATA" --batch "${3:-8192}" --cpu-procs 16 --out "$OUT/bench" \
+      --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -12
+  echo "[benchmark done at $(( $(date +%s) - t0 )) s]"
 else
   GT=${3:-4000}; BB=${4:-8192}
   python -m eval.sim_trials --grasps gt --data "$DATA" --trials "$GT" --cpu-procs 16 --cross-check 256 \
