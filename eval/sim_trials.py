@@ -479,9 +479,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="mjx: batched on the JAX devices; cpu: every trial in CPU MuJoCo; "
                          "auto: mjx when JAX sees an accelerator, else cpu")
     ap.add_argument("--batch", type=int, default=4096, help="trials per jit call")
-    ap.add_argument("--layout-groups", type=int, default=4,
+    ap.add_argument("--layout-groups", type=int, default=None,
                     help="compiled slot layouts at most (trials grouped by the slots their worlds need); "
-                         "1 = every world padded to the largest")
+                         "1 = every world padded to the largest; default: see default_layout_groups")
     ap.add_argument("--cross-check", type=int, default=128, help="trials re-run in CPU MuJoCo")
     ap.add_argument("--cpu-procs", type=int, default=None, help="CPU processes (default: all cores)")
     ap.add_argument("--pictures", type=int, default=3, help="successes and failures drawn")
@@ -496,6 +496,19 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
+def default_layout_groups(backend: str) -> int:
+    """Slot layouts to compile when ``--layout-groups`` is not given.
+
+    On an accelerator one full batch beats several part-filled ones: on an H100
+    (``--benchmark --batch 8192``, 2026-12-13) 8,192 ground-truth trials in one 12/6/2
+    layout took 1.8 s, and the same trials in 4 smaller layouts (4 calls of 980-3,139
+    trials) 2.4 s together, since a call's time falls far less than its trials and slots.
+    On JAX's CPU backend, where the time follows the work, 4 layouts ran 1.45x (256 trials).
+    """
+    import jax
+    return 1 if backend == "mjx" and jax.default_backend() != "cpu" else 4
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     args = parse_args(argv)
     enable_compile_cache(args.compile_cache)
@@ -504,6 +517,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if args.backend == "auto":
         import jax
         args.backend = "cpu" if jax.default_backend() == "cpu" else "mjx"
+    if args.layout_groups is None:
+        args.layout_groups = default_layout_groups(args.backend)
     rng = np.random.default_rng(args.seed)
     root = Path(args.data) if args.data else default_data_root(args.scenes)
     images = td.discover_images(root, None if args.split == "all" else args.split)
@@ -569,8 +584,8 @@ def benchmark(args: argparse.Namespace) -> dict:
     builder = td.TrialBuilder(cfg)
     ndev = len(jax.local_devices())
     runs = {}
-    modes = [("one layout", 1)] + ([(f"<= {args.layout_groups} layouts", args.layout_groups)]
-                                   if args.layout_groups > 1 else [])
+    k_groups = 4 if args.layout_groups is None else args.layout_groups
+    modes = [("one layout", 1)] + ([(f"<= {k_groups} layouts", k_groups)] if k_groups > 1 else [])
     for name, k in modes:
         groups = builder.build_groups(requests, k)
         if all(g.batch is None for g in groups):

@@ -470,7 +470,8 @@ def _square_touch(t_first, lo, touching, jaw, p: GripperParams) -> np.ndarray:
     t_n, t_m, t_p = (t_first[:, side == k].min(1) for k in (0, 1, 2))         # +inf: no object
     mid = touching[:, side == 1].any(1)
     pocket = np.isfinite(t_n) & np.isfinite(t_p) & (t_n < t_m) & (t_p < t_m)
-    slope = (t_m - lo) / (0.45 * jaw)
+    with np.errstate(invalid="ignore"):      # a plate that meets nothing: inf - inf, NaN fails
+        slope = (t_m - lo) / (0.45 * jaw)
     return mid | pocket | (slope <= np.tan(p.friction_cone))
 
 

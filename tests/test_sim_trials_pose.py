@@ -240,3 +240,11 @@ def test_chunk_is_the_next_power_of_two_capped_on_the_cpu_backend():
     assert st._chunk(3, 4096, 1) == 4 and st._chunk(1000, 4096, 1, "gpu") == 1024
     assert st._chunk(9000, 4096, 1) == 4096 and st._chunk(1, 4096, 8) == 8
     assert st._chunk(1000, 4096, 1, "cpu") == st.CPU_MAX_CHUNK == 256
+
+
+def test_layout_groups_default_one_on_an_accelerator_four_on_the_cpu(monkeypatch):
+    import jax
+    from eval import sim_trials as st
+    assert st.default_layout_groups("mjx") == 4 and st.default_layout_groups("cpu") == 4   # JAX CPU here
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert st.default_layout_groups("mjx") == 1 and st.default_layout_groups("cpu") == 4

@@ -26,7 +26,7 @@ if [ "$MODE" = gsmr ]; then
   python -m train.gsmr --config "$CONFIG" --split image --data "$DATA" --workdir "$WD" --steps "$STEPS" \
       --set train.max_train_seconds=$MAXS --no-progress 2>&1 | quiet | tail -6
   echo "[trained at $(( $(date +%s) - t0 )) s]"
-  python -m eval.sim_trials --grasps gsmr --workdir "$WD" --data "$DATA" --trials "$PRES" --layout-groups 2 $THR \
+  python -m eval.sim_trials --grasps gsmr --workdir "$WD" --data "$DATA" --trials "$PRES" $THR \
       --cpu-procs 16 --out "$OUT/gsmr" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -45
   echo "[table III done at $(( $(date +%s) - t0 )) s]"
 elif [ "$MODE" = bench ]; then
