@@ -348,9 +348,17 @@ def stack_variants(variants: Sequence[Variant]) -> dict[str, np.ndarray]:
             if b is None or a.shape != b.shape or not np.array_equal(a, b):
                 raise ValueError(f"model field {name!r} differs between trial variants but is not "
                                  "batched; add it to sim.trial_world.BATCHED_FIELDS")
+    real = float_dtype()
     return {f: np.stack([np.asarray(getattr(v.model, f)) for v in variants]).astype(
-        np.float32 if getattr(variants[0].model, f).dtype.kind == "f" else getattr(variants[0].model, f).dtype)
+        real if getattr(variants[0].model, f).dtype.kind == "f" else getattr(variants[0].model, f).dtype)
         for f in BATCHED_FIELDS}
+
+
+def float_dtype() -> type:
+    """The real dtype of batched trial arrays: JAX's (float64 under ``JAX_ENABLE_X64=1``,
+    which MJX then runs in -- the way to tell float32 effects from MJX's own physics)."""
+    import jax
+    return np.float64 if jax.config.jax_enable_x64 else np.float32
 
 
 def quat_to_mat(q: Any) -> np.ndarray:

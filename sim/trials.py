@@ -43,7 +43,7 @@ from mujoco import mjx
 from sim import gripper as gr
 from sim import trial_world as tw
 
-# plan vector layout (one row per trial, float32)
+# plan vector layout (one row per trial, float32; float64 under JAX_ENABLE_X64)
 PLAN_FIELDS = ("x", "y", "z_grasp", "z_pre", "yaw", "open_half")
 PLAN_SIZE = len(PLAN_FIELDS)
 
@@ -319,7 +319,7 @@ def make_plan(cmd: GraspCommand, table_z: float, scene_top: float, cfg: TrialCon
     z_pre = max(z + cfg.pregrasp_height, scene_top + 0.01)
     open_half = float(np.clip(cmd.opening / 2 + cfg.open_margin, 0.005, g.max_finger))
     yaw = float(gr.yaw_for_opening(cmd.angle))
-    return np.asarray([x, y, z_grasp, z_pre, yaw, open_half], np.float32)
+    return np.asarray([x, y, z_grasp, z_pre, yaw, open_half], tw.float_dtype())
 
 
 def initial_state(variant: tw.Variant, plan: np.ndarray, index: tw.WorldIndex
@@ -329,7 +329,7 @@ def initial_state(variant: tw.Variant, plan: np.ndarray, index: tw.WorldIndex
     x, y, _, z_pre, yaw, open_half = plan
     for adr, v in zip(index.gripper_qpos, (x, y, z_pre, yaw, open_half, open_half)):
         qpos[adr] = v
-    return qpos.astype(np.float32), np.zeros(variant.model.nv, np.float32)
+    return qpos.astype(tw.float_dtype()), np.zeros(variant.model.nv, tw.float_dtype())
 
 
 def build_batch(variants: Sequence[tw.Variant], trials: Sequence[tuple[int, np.ndarray]],
@@ -337,11 +337,11 @@ def build_batch(variants: Sequence[tw.Variant], trials: Sequence[tuple[int, np.n
     """Trials given as ``(variant index, plan)`` -> a :class:`TrialBatch` (target = slot 0)."""
     stacked = tw.stack_variants(variants)
     vidx = np.asarray([v for v, _ in trials], np.int32)
-    plans = np.stack([np.asarray(p, np.float32) for _, p in trials]) if trials else \
-        np.zeros((0, PLAN_SIZE), np.float32)
+    real = tw.float_dtype()
+    plans = np.stack([np.asarray(p, real) for _, p in trials]) if trials else np.zeros((0, PLAN_SIZE), real)
     states = [initial_state(variants[v], p, index) for v, p in trials]
-    qpos = np.stack([s[0] for s in states]) if states else np.zeros((0, index.nq), np.float32)
-    qvel = np.stack([s[1] for s in states]) if states else np.zeros((0, index.nv), np.float32)
+    qpos = np.stack([s[0] for s in states]) if states else np.zeros((0, index.nq), real)
+    qvel = np.stack([s[1] for s in states]) if states else np.zeros((0, index.nv), real)
     return TrialBatch({k: v[vidx] for k, v in stacked.items()}, qpos, qvel, plans,
                       np.zeros(len(trials), np.int32), vidx)
 

@@ -125,3 +125,19 @@ def test_slot_overflow_names_the_object():
     obj = tw.TrialObject("crate", "box", (0, 0, 0.01), (1, 0, 0, 0), many)
     with pytest.raises(ValueError, match="crate.*3 box geoms.*holds 1"):
         tw.assign_slots(obj, LAYOUT)
+
+
+def test_batch_reals_follow_jax_x64(trials):
+    """Under JAX_ENABLE_X64 every real array of a batch is float64, so MJX runs in float64
+    (a scan with float32 inputs and float64 physics would not even trace)."""
+    import jax
+    variants, env = trials["variants"], trials["env"]
+    specs = [(0, trials["batch"].plan[0])]
+    reals = lambda b: {np.asarray(a).dtype for a in (b.qpos, b.qvel, b.plan, *b.fields.values())
+                       if np.asarray(a).dtype.kind == "f"}
+    assert reals(tr.build_batch(variants, specs, env.index)) == {np.dtype(np.float32)}
+    jax.config.update("jax_enable_x64", True)
+    try:
+        assert reals(tr.build_batch(variants, specs, env.index)) == {np.dtype(np.float64)}
+    finally:
+        jax.config.update("jax_enable_x64", False)
