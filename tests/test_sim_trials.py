@@ -8,7 +8,13 @@ width, 3 the bar with the jaws along its length (at 90 deg: too long for the jaw
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,8 +32,8 @@ def _box(name, half, pos, mass):
     return tw.TrialObject(name, "box", pos, (1.0, 0.0, 0.0, 0.0), (prim,))
 
 
-@pytest.fixture(scope="module")
-def trials():
+def _batch():
+    """The 6 trials of the module docstring: (variants, batch, env)."""
     box = _box("box", (0.025, 0.03, 0.03), (0.05, -0.02, 0.03), 0.15)
     bar = _box("bar", (0.12, 0.01, 0.01), (0.0, 0.1, 0.01), 0.07)
     variants = [tw.compile_variant([o], 0.0, LAYOUT, CFG.gripper, CFG.physics) for o in (box, bar)]
@@ -47,6 +53,12 @@ def trials():
     dof = env.index.object_dof[0]
     batch.qvel[4, dof + 2] = np.nan                      # a NaN in the world
     batch.qvel[5, dof:dof + 3] = 1e4                     # an exploding one
+    return variants, batch, env
+
+
+@pytest.fixture(scope="module")
+def trials():
+    variants, batch, env = _batch()
     # unoptimised XLA: half the CPU compile time, and 8 trials still run in a second
     runner = tr.TrialRunner(env, chunk=8, compiler_options={"xla_backend_optimization_level": 0})
     gpu = runner.run(batch)
@@ -141,3 +153,36 @@ def test_batch_reals_follow_jax_x64(trials):
         assert reals(tr.build_batch(variants, specs, env.index)) == {np.dtype(np.float64)}
     finally:
         jax.config.update("jax_enable_x64", False)
+
+
+_SHARDED = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, {tests!r})
+    import jax
+    import numpy as np
+    assert jax.device_count() == 2, jax.devices()
+    import test_sim_trials as t
+    from sim import trials as tr
+    variants, batch, env = t._batch()
+    runner = tr.TrialRunner(env, chunk=6, compiler_options={{"xla_backend_optimization_level": 0}})
+    out = runner.run_device(runner.put(batch))
+    res = {{k: np.asarray(v)[:len(batch)] for k, v in jax.device_get(out).items()}}
+    print("RESULT", json.dumps({{"devices": len(out["success"].sharding.device_set), "chunk": runner.chunk,
+          "success": res["success"].tolist(), "unstable": res["unstable"].tolist(),
+          "lift": [None if x != x else float(x) for x in res["lift"]]}}))
+""")
+
+
+def test_trials_shard_over_two_devices_with_the_same_outcomes(trials):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    code = _SHARDED.format(tests=str(Path(__file__).parent))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         cwd=Path(__file__).parents[1], timeout=400)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.split("RESULT", 1)[1])
+    assert got["devices"] == 2 and got["chunk"] == 6          # 6 worlds, 3 per device
+    one = trials["mjx"]
+    assert got["success"] == one["success"][:6].tolist() and got["unstable"] == one["unstable"][:6].tolist()
+    lift = np.array([np.nan if x is None else x for x in got["lift"]])
+    # float32 sums vectorised over 3 worlds instead of 8 round differently: 0.1 mm
+    np.testing.assert_allclose(lift, one["lift"][:6], atol=1e-4, equal_nan=True)
