@@ -13,7 +13,8 @@ Labels are made in 3D first, once per scene, then projected into every view:
 3. At the pad height the two plates must hold the object: their first contacts (the
    extreme points along the closing axis) must lie nearly across from each other,
    within the friction cone (see :func:`_antipodal`), and thin round rods are not
-   pinched far apart (:func:`_rod_pinch_ok`: scissor loops closed on diagonally).
+   pinched far apart (:func:`_rod_pinch_ok`: scissor loops closed on diagonally), and a
+   ball's single touch point lies well inside the trial pad (:func:`_ball_on_pad`).
 4. The rectangle (opening = width + 2 margin, jaw = h) is projected into the image at
    the object's top height; where an oblique view shows the object's sides under a jaw,
    :func:`fit_to_mask` widens it to the visible run of the object plus the margin.
@@ -69,6 +70,8 @@ class GripperParams:
     thin_rod_radius: float = 0.0045  # rounded parts this thin (scissor loops, shafts) ...
     max_rod_span: float = 0.040      # ... are pinched between both plates only this far apart
                                      # (see :func:`_rod_pinch_ok`)
+    pad_edge_margin: float = 0.003   # a ball's single touch point stays this far inside the
+                                     # trial pad's side edges (see :func:`_ball_on_pad`)
 
 
 @dataclasses.dataclass
@@ -426,7 +429,29 @@ def _antipodal(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperPa
     good = c["good"] & (c["pair"] & (c["dist"] <= tol)).any((1, 2))
     good &= _square_touch(c["t_first"], lo, c["left"], jaw, p) & _square_touch(-c["t_last"], -hi, c["right"], jaw, p)
     good &= _rod_pinch_ok(ga, c["geom_lo"], c["geom_hi"], hi - lo, p)
+    good &= _ball_on_pad(ga, c["geom_lo"], centre_xy, dirs, p) & _ball_on_pad(ga, c["geom_hi"], centre_xy, dirs, p)
     return good
+
+
+def _ball_on_pad(ga: GeomArray, geom, centre_xy, dirs, p: GripperParams) -> np.ndarray:
+    """``[N]`` False where a plate first touches a sphere whose single touch point lies
+    within ``pad_edge_margin`` of the trial pad's side edge (or beyond it).
+
+    A flat pad meets a ball at one point, straight across from the ball's centre, so
+    that point sits as far across the jaw from the grasp's closing line as the centre
+    does (``dirs [N, 2]`` through ``centre_xy [N, 2]``). The label's jaw (the rectangle's
+    h, up to 28 mm) is not the trial's pad (``pad_jaw``, 22 mm): balls seeded 0.3 radius
+    off their centre (9-10 mm for 30-34 mm fruit) are touched 1-2 mm from the pad's edge,
+    and a millimetre or two of pose error or of the ball rolling while the first pad
+    pushes it puts the touch on the edge, which squeezes the ball out sideways (in the
+    trials such grasps dropped about half their fruit; 7.5 mm off held every time).
+    """
+    g = np.asarray(geom, np.int64)
+    ball = ga.types[g] == SPHERE
+    rel = ga.pos[g, :2] - np.asarray(centre_xy)
+    d = np.asarray(dirs)
+    across = np.abs(rel[:, 0] * d[:, 1] - rel[:, 1] * d[:, 0])
+    return ~ball | (across <= p.pad_jaw / 2 - p.pad_edge_margin)
 
 
 def _rod_pinch_ok(ga: GeomArray, geom_lo, geom_hi, span, p: GripperParams) -> np.ndarray:

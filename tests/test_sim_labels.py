@@ -6,7 +6,8 @@ Each test builds a few primitives (or one seeded object) on the table and calls 
 import numpy as np
 import pytest
 
-from sim.labels import GripperParams, _antipodal, _plate_contacts, _rod_pinch_ok, _square_touch, object_grasps
+from sim.labels import (GripperParams, _antipodal, _ball_on_pad, _plate_contacts, _rod_pinch_ok, _square_touch,
+                        object_grasps)
 from sim.objects import make_object
 from sim.objects.primitives import CAPSULE, aabb, axis_angle_quat, geom_array, quat_from_z
 
@@ -153,3 +154,40 @@ def test_scissors_keep_grasps_but_none_from_loop_to_loop(seed):
     n, bad = loop_to_loop(GripperParams())
     assert n >= 4 and bad == 0                               # blades' root and pivot kept
     assert loop_to_loop(GripperParams(max_rod_span=1.0))[1] >= 1  # what the rule removes
+
+
+def _ball(r, pos=(0.0, 0.0)):
+    return "sphere", (r,), (pos[0], pos[1], r), (1.0, 0.0, 0.0, 0.0)
+
+
+def test_ball_touch_point_must_lie_well_inside_the_trial_pad_by_hand():
+    # A flat pad meets a ball straight across from its centre: the touch point is as far
+    # across the jaw as the centre is from the closing line. 22 mm pads, 3 mm margin: 8 mm.
+    _, ga = _grasps([_ball(0.03), _capsule_x(0.2)])                 # geom 0 ball, 1 capsule
+    p = GripperParams()
+    centre = np.array([[0.0, 0.0], [0.0, 0.0079], [0.0, -0.0081], [0.0, 0.0092], [0.0, 0.2092]])
+    dirs = np.tile([1.0, 0.0], (5, 1))                               # closing along x
+    ok = _ball_on_pad(ga, np.array([0, 0, 0, 0, 1]), centre, dirs, p)
+    assert ok.tolist() == [True, True, False, False, True]           # the capsule: no rule
+    assert _ball_on_pad(ga, np.array([0]), centre[3:4], dirs[:1], GripperParams(pad_edge_margin=0.0))[0]
+
+
+@pytest.mark.parametrize("r", [0.030, 0.034])
+def test_big_ball_keeps_only_grasps_near_its_centre_line(r):
+    # Fruit of 30-34 mm radius are seeded 0.3 r (9-10 mm) off their centre too; in the
+    # trials those dropped about half their fruit. The rule alone removes them; the
+    # grasps through the centre stay.
+    def offsets(p):
+        g = object_grasps(_grasps([_ball(r)])[1], np.zeros(1, np.int64), 1, np.random.default_rng(1), p)
+        return np.abs(g.centre[:, 0] * g.axis[:, 1] - g.centre[:, 1] * g.axis[:, 0])
+
+    kept, unruled = offsets(GripperParams()), offsets(GripperParams(pad_edge_margin=-1.0))
+    assert len(kept) >= 2 and np.all(kept <= 0.008)
+    assert np.sum(unruled > 0.0085) >= 4
+
+
+def test_small_ball_keeps_its_off_centre_grasps():
+    # 25 mm fruit: 0.3 r = 7.5 mm off, inside the pad with margin; these held in the trials.
+    g, _ = _grasps([_ball(0.025)], seed=1)
+    off = np.abs(g.centre[:, 0] * g.axis[:, 1] - g.centre[:, 1] * g.axis[:, 0])
+    assert np.sum(off > 0.007) >= 4
