@@ -70,7 +70,7 @@ class GripperParams:
     thin_rod_radius: float = 0.0045  # rounded parts this thin (scissor loops, shafts) ...
     max_rod_span: float = 0.040      # ... are pinched between both plates only this far apart
                                      # (see :func:`_rod_pinch_ok`)
-    pad_edge_margin: float = 0.003   # a ball's single touch point stays this far inside the
+    pad_edge_margin: float = 0.002   # a ball's single touch point stays this far inside the
                                      # trial pad's side edges (see :func:`_ball_on_pad`)
 
 
@@ -444,7 +444,8 @@ def _ball_on_pad(ga: GeomArray, geom, centre_xy, dirs, p: GripperParams) -> np.n
     off their centre (9-10 mm for 30-34 mm fruit) are touched 1-2 mm from the pad's edge,
     and a millimetre or two of pose error or of the ball rolling while the first pad
     pushes it puts the touch on the edge, which squeezes the ball out sideways (in the
-    trials such grasps dropped about half their fruit; 7.5 mm off held every time).
+    trials grasps 9.6-10 mm off dropped about half their fruit, while 7.5 mm and
+    8.8-9 mm off held every time: hence a 2 mm margin, a 9 mm limit).
     """
     g = np.asarray(geom, np.int64)
     ball = ga.types[g] == SPHERE

@@ -162,19 +162,19 @@ def _ball(r, pos=(0.0, 0.0)):
 
 def test_ball_touch_point_must_lie_well_inside_the_trial_pad_by_hand():
     # A flat pad meets a ball straight across from its centre: the touch point is as far
-    # across the jaw as the centre is from the closing line. 22 mm pads, 3 mm margin: 8 mm.
+    # across the jaw as the centre is from the closing line. 22 mm pads, 2 mm margin: 9 mm.
     _, ga = _grasps([_ball(0.03), _capsule_x(0.2)])                 # geom 0 ball, 1 capsule
     p = GripperParams()
-    centre = np.array([[0.0, 0.0], [0.0, 0.0079], [0.0, -0.0081], [0.0, 0.0092], [0.0, 0.2092]])
+    centre = np.array([[0.0, 0.0], [0.0, 0.0089], [0.0, -0.0091], [0.0, 0.0095], [0.0, 0.2095]])
     dirs = np.tile([1.0, 0.0], (5, 1))                               # closing along x
     ok = _ball_on_pad(ga, np.array([0, 0, 0, 0, 1]), centre, dirs, p)
     assert ok.tolist() == [True, True, False, False, True]           # the capsule: no rule
     assert _ball_on_pad(ga, np.array([0]), centre[3:4], dirs[:1], GripperParams(pad_edge_margin=0.0))[0]
 
 
-@pytest.mark.parametrize("r", [0.030, 0.034])
+@pytest.mark.parametrize("r", [0.032, 0.034])
 def test_big_ball_keeps_only_grasps_near_its_centre_line(r):
-    # Fruit of 30-34 mm radius are seeded 0.3 r (9-10 mm) off their centre too; in the
+    # Fruit of 32-34 mm radius are seeded 0.3 r (9.6-10 mm) off their centre too; in the
     # trials those dropped about half their fruit. The rule alone removes them; the
     # grasps through the centre stay.
     def offsets(p):
@@ -182,8 +182,8 @@ def test_big_ball_keeps_only_grasps_near_its_centre_line(r):
         return np.abs(g.centre[:, 0] * g.axis[:, 1] - g.centre[:, 1] * g.axis[:, 0])
 
     kept, unruled = offsets(GripperParams()), offsets(GripperParams(pad_edge_margin=-1.0))
-    assert len(kept) >= 2 and np.all(kept <= 0.008)
-    assert np.sum(unruled > 0.0085) >= 4
+    assert len(kept) >= 2 and np.all(kept <= 0.009)
+    assert np.sum(unruled > 0.0093) >= 4
 
 
 def test_small_ball_keeps_its_off_centre_grasps():
