@@ -4,7 +4,7 @@ Labels are made in 3D first, once per scene, then projected into every view:
 
 1. Seeds from each geom of each part: across a capsule's axis at points along it,
    across each horizontal axis of a box at points along the other, through a sphere's
-   centre at six angles (plus small angle offsets).
+   centre at twelve angles, some 0.3 radius (a lone ball: at most 7.5 mm) to either side.
 2. For a seed (point c, closing direction n, jaw length h) the object's top-down
    footprint along n is sampled on lines across the jaw: the connected interval that
    holds c is what the jaws close on. It must fit the gripper (width + 2 margin <= max
@@ -72,6 +72,7 @@ class GripperParams:
                                      # (see :func:`_rod_pinch_ok`)
     pad_edge_margin: float = 0.002   # a ball's single touch point stays this far inside the
                                      # trial pad's side edges (see :func:`_ball_on_pad`)
+    max_round_offset: float = 0.0075  # a lone ball's seeds lie 0.3 radius off its centre, at most this
 
 
 @dataclasses.dataclass
@@ -124,14 +125,19 @@ def _seeds(ga: GeomArray, p: GripperParams):
             pts.append(np.repeat(np.asarray(c, np.float64)[None, :], len(offs), 0))
             dirs.append(np.stack([co * n[0] - si * n[1], si * n[0] + co * n[1]], -1))
 
-    def add_round(c, radius):
+    def add_round(c, radius, limit=np.inf):
         d, across, off = _ROUND_DIRS
-        pts.append(c[None, :] + (off * radius)[:, None] * across)
+        pts.append(c[None, :] + np.clip(off * radius, -limit, limit)[:, None] * across)
         dirs.append(d)
 
+    # A lone ball's mass centre lies on the line through both touch points, wherever the
+    # pads meet it, so only the pad's edge bounds its seeds (0.3 r of a big fruit is near
+    # it). A ball with a second geom (a pear's neck) swings about that line, and seeds
+    # off to the far side of the neck dropped it: those stay at 0.3 r for the ball rule.
+    lone_ball = len(ga.types) == 1 and ga.types[0] == SPHERE
     for t, size, c, r in zip(ga.types, ga.size, ga.pos, ga.rot):
         if t == SPHERE:
-            add_round(c[:2], size[0])
+            add_round(c[:2], size[0], p.max_round_offset if lone_ball else np.inf)
         elif t == CAPSULE:
             a_xy = r[:2, 2]
             na = math.hypot(a_xy[0], a_xy[1])

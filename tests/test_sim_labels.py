@@ -3,11 +3,12 @@
 Each test builds a few primitives (or one seeded object) on the table and calls the
 3D labeller; no rendering, no physics.
 """
+import dataclasses
 import numpy as np
 import pytest
 
-from sim.labels import (GripperParams, _antipodal, _ball_on_pad, _plate_contacts, _rod_pinch_ok, _square_touch,
-                        object_grasps)
+from sim.labels import (GripperParams, _antipodal, _ball_on_pad, _plate_contacts, _rod_pinch_ok, _seeds,
+                        _square_touch, object_grasps)
 from sim.objects import make_object
 from sim.objects.primitives import CAPSULE, aabb, axis_angle_quat, geom_array, quat_from_z
 
@@ -172,18 +173,41 @@ def test_ball_touch_point_must_lie_well_inside_the_trial_pad_by_hand():
     assert _ball_on_pad(ga, np.array([0]), centre[3:4], dirs[:1], GripperParams(pad_edge_margin=0.0))[0]
 
 
-@pytest.mark.parametrize("r", [0.032, 0.034])
-def test_big_ball_keeps_only_grasps_near_its_centre_line(r):
-    # Fruit of 32-34 mm radius are seeded 0.3 r (9.6-10 mm) off their centre too; in the
-    # trials those dropped about half their fruit. The rule alone removes them; the
-    # grasps through the centre stay.
-    def offsets(p):
-        g = object_grasps(_grasps([_ball(r)])[1], np.zeros(1, np.int64), 1, np.random.default_rng(1), p)
+@pytest.mark.parametrize("r", [0.031, 0.033])
+def test_big_ball_is_seeded_near_its_centre_line_at_every_angle(r):
+    # Seeded 0.3 r (9.3-10 mm) off their centre, 31-34 mm fruit dropped about half their
+    # grasps in the trials. The seeds stop at 7.5 mm, which held, so all twelve angles
+    # stay (a 34 mm one fills the 85 mm opening, and loses some to the raster); unclipped,
+    # the ball rule alone removes the far ones.
+    def grasps(p):
+        return object_grasps(_grasps([_ball(r)])[1], np.zeros(1, np.int64), 1, np.random.default_rng(1), p)
+
+    def offsets(g):
         return np.abs(g.centre[:, 0] * g.axis[:, 1] - g.centre[:, 1] * g.axis[:, 0])
 
-    kept, unruled = offsets(GripperParams()), offsets(GripperParams(pad_edge_margin=-1.0))
-    assert len(kept) >= 2 and np.all(kept <= 0.009)
-    assert np.sum(unruled > 0.0093) >= 4
+    g = grasps(GripperParams())
+    angles = np.round(np.degrees(np.arctan2(g.axis[:, 1], g.axis[:, 0])) % 180).astype(int)
+    assert len(set(angles.tolist())) == 12 and np.all(offsets(g) <= 0.0076)
+    assert np.sum(offsets(g) > 0.007) >= 4                         # the off-centre seeds are there
+    unclipped = GripperParams(max_round_offset=1.0)
+    assert np.sum(offsets(grasps(unclipped)) > 0.0091) == 0        # the rule removes them ...
+    free = grasps(dataclasses.replace(unclipped, pad_edge_margin=-1.0))
+    assert np.sum(offsets(free) > 0.0091) >= 4                     # ... which exist without it
+
+
+def test_only_a_lone_ball_has_its_seeds_drawn_in():
+    # A pear (ball + neck) swings about the line through the pad touches; seeded 5-7.5 mm
+    # off to the far side of its neck it dropped in the trials, so only a lone ball's seeds
+    # are drawn in to 7.5 mm; the pear's ball keeps 0.3 r (9.3 mm), past the ball rule's
+    # 9 mm limit.
+    def ball_offsets(geoms):
+        pts, dirs = _seeds(_grasps(geoms)[1], GripperParams())
+        pts, dirs = pts[:12], dirs[:12]                        # the first geom's seeds
+        return np.round(np.abs(pts[:, 0] * dirs[:, 1] - pts[:, 1] * dirs[:, 0]), 6)
+
+    neck = ("sphere", (0.018,), (0.025, 0.0, 0.031), (1.0, 0.0, 0.0, 0.0))
+    assert sorted(set(ball_offsets([_ball(0.031)]).tolist())) == [0.0, 0.0075]
+    assert sorted(set(ball_offsets([_ball(0.031), neck]).tolist())) == [0.0, 0.0093]
 
 
 def test_small_ball_keeps_its_off_centre_grasps():
