@@ -2,7 +2,7 @@
 
 An image grasp ``(x, y, w, h, theta)`` (:mod:`jaxtog.geometry`) is the gripper's
 footprint drawn at the height of the surface it closes on (that is how
-:func:`sim.labels.project_grasps` draws labels). Its world pose, for a gripper that
+:func:`sim.label_images.project_grasps` draws labels). Its world pose, for a gripper that
 approaches along the table normal (world +z) whatever the camera's tilt:
 
 1. surface height ``z_top``: a high percentile of the heights of the depth pixels inside

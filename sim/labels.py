@@ -17,11 +17,13 @@ Labels are made in 3D first, once per scene, then projected into every view:
    ball's single touch point lies well inside the trial pad (:func:`_ball_on_pad`).
 4. The rectangle (opening = width + 2 margin, jaw = h) is projected into the image at
    the object's top height; where an oblique view shows the object's sides under a jaw,
-   :func:`fit_to_mask` widens it to the visible run of the object plus the margin.
-   Corners are rounded as they are written.
-5. :func:`check_grasps` keeps a label only if its centre pixel is on the object's
-   visible mask, both jaw regions are off the object (and, strictly, off every object),
-   and no other object shows between the jaws.
+   :func:`~sim.label_images.fit_to_mask` widens it to the visible run of the object
+   plus the margin. Corners are rounded as they are written.
+5. :func:`~sim.label_images.check_grasps` keeps a label only if its centre pixel is on
+   the object's visible mask, both jaw regions are off the object (and, strictly, off
+   every object), and no other object shows between the jaws.
+
+Steps 1-3 are here; steps 4 and 5 live in :mod:`sim.label_images`.
 
 Every label carries the object's instance id, the part under its centre and that
 part's affordances; the 3D grasp (centre, closing axis, opening, heights) goes into the
@@ -34,12 +36,9 @@ import math
 
 import numpy as np
 
-from jaxtog.geometry import corners_to_grasp, grasp_to_corners
 from sim.gripper import GripperConfig
 from sim.objects.primitives import (BOX, CAPSULE, SPHERE, GeomArray, column_extent, height_map,
                                     signed_distance)
-
-CORNER_DECIMALS = 3      # rectangle files carry 3 decimals; labels are checked as written
 
 
 @dataclasses.dataclass(frozen=True)
@@ -505,153 +504,3 @@ def _square_touch(t_first, lo, touching, jaw, p: GripperParams) -> np.ndarray:
     with np.errstate(invalid="ignore"):      # a plate that meets nothing: inf - inf, NaN fails
         slope = (t_m - lo) / (0.45 * jaw)
     return mid | pocket | (slope <= np.tan(p.friction_cone))
-
-
-# --------------------------------------------------------------------------- image
-def project_grasps(g3: Grasps3D, camera) -> np.ndarray:
-    """3D grasps -> ``[G, 5]`` image grasps ``(x, y, w, h, theta)`` as written to files.
-
-    The rectangle is the gripper's footprint at the object's top height: opening edge
-    along the closing axis (length = opening), jaw edges of length = jaw. Corners are
-    rounded to :data:`CORNER_DECIMALS` and refitted, i.e. exactly what a reader gets.
-    """
-    if len(g3) == 0:
-        return np.zeros((0, 5), np.float32)
-    u = g3.axis * (g3.opening / 2)[:, None]
-    v = np.stack([-g3.axis[:, 1], g3.axis[:, 0], np.zeros(len(g3))], -1) * (g3.jaw / 2)[:, None]
-    c = g3.centre
-    corners3 = np.stack([c - u - v, c + u - v, c + u + v, c - u + v], 1)      # [G, 4, 3]
-    uv, _ = camera.project(corners3)
-    g = corners_to_grasp(uv)
-    return written_grasps(g)
-
-
-def written_grasps(g: np.ndarray) -> np.ndarray:
-    """Grasps as they read back from a rectangle file with rounded corners."""
-    corners = np.round(grasp_to_corners(np.asarray(g, np.float64)), CORNER_DECIMALS)
-    return corners_to_grasp(corners).astype(np.float64)
-
-
-def grasp_corners_text(g: np.ndarray) -> str:
-    """Cornell/OCID rectangle text (4 ``x y`` lines per grasp) for ``[G, 5]`` grasps."""
-    corners = np.round(grasp_to_corners(np.asarray(g, np.float64).reshape(-1, 5)), CORNER_DECIMALS)
-    flat = corners.reshape(-1).tolist()
-    line = f"%.{CORNER_DECIMALS}f %.{CORNER_DECIMALS}f\n"
-    return (line * (len(flat) // 2)) % tuple(flat)
-
-
-def fit_to_mask(grasps: np.ndarray, instance_map: np.ndarray, target_ids, margin_px) -> np.ndarray:
-    """Widen image grasps whose jaws would land on the target's visible mask.
-
-    A top-down grasp projected at the object's top height is exact for a camera looking
-    straight down, but an oblique camera also sees the object's sides, and the jaw nearer
-    the camera then falls on them. For each grasp the target's mask is walked along the
-    opening axis (three lines across the jaw); when the run of mask pixels through the
-    centre plus ``margin_px`` on each side is wider than the grasp, the grasp becomes
-    that run plus margins, centred on it. Grasps whose run reaches the image border are
-    returned unchanged (the check rejects them).
-    """
-    g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
-    if len(g) == 0:
-        return g
-    n = len(g)
-    tid = np.broadcast_to(np.asarray(target_ids), (n,)).astype(np.int64)
-    m_px = np.broadcast_to(np.asarray(margin_px, np.float64), (n,))
-    inst = np.asarray(instance_map)
-    h_img, w_img = inst.shape
-    reach = float(np.max(g[:, 2])) + 2 * float(np.max(m_px)) + 4
-    step = 0.5
-    k0 = int(np.ceil(reach / step))
-    t = (np.arange(2 * k0 + 1) - k0) * step                              # [K]
-    x, y, w, h, th = g.T
-    u = np.stack([np.cos(th), np.sin(th)], -1)
-    v = np.stack([-u[:, 1], u[:, 0]], -1)
-    across = np.array([-0.45, 0.0, 0.45])
-    pts = (g[:, None, None, :2] + t[None, None, :, None] * u[:, None, None, :]
-           + (across[None, :, None, None] * h[:, None, None, None]) * v[:, None, None, :])
-    vals = _pixels(inst, pts[..., 0], pts[..., 1])
-    occ = (vals == tid[:, None, None]).any(1)                            # [G, K]
-    edge = (vals < 0).all(1)                                             # off-image samples
-    idx = np.arange(len(t))
-    stop = ~occ | edge
-    left = np.where(stop[:, :k0], idx[:k0], -1).max(1)
-    right = np.where(stop[:, k0 + 1:], idx[k0 + 1:], len(t)).min(1)
-    valid = occ[:, k0] & (left >= 0) & (right < len(t)) & ~edge[np.arange(n), np.clip(left, 0, len(t) - 1)] \
-        & ~edge[np.arange(n), np.clip(right, 0, len(t) - 1)]
-    t_lo = t[np.clip(left, 0, len(t) - 1)] + step / 2
-    t_hi = t[np.clip(right, 0, len(t) - 1)] - step / 2
-    need = (t_hi - t_lo) + 2 * m_px
-    # Only widen where the projected rectangle does not already clear the run.
-    widen = valid & ((t_hi + m_px > w / 2) | (-t_lo + m_px > w / 2))
-    mid = (t_lo + t_hi) / 2
-    g[widen, 0] = x[widen] + mid[widen] * u[widen, 0]
-    g[widen, 1] = y[widen] + mid[widen] * u[widen, 1]
-    g[widen, 2] = np.maximum(need[widen], w[widen])
-    return g
-
-
-def check_grasps(grasps: np.ndarray, instance_map: np.ndarray, target_ids, *, jaw_px: float = 3.0,
-                 strict: bool = True) -> np.ndarray:
-    """Which image grasps are honest for their target instance: ``[G] bool``.
-
-    Args:
-      grasps: ``[G, 5]`` (x, y, w, h, theta) pixels.
-      instance_map: ``[H, W]`` int instance ids (0 background / table).
-      target_ids: ``[G]`` (or one int) instance id each grasp is meant for.
-      jaw_px: thickness of the jaw regions checked outward from each jaw edge.
-      strict: jaw regions must also be off every other object; without it they must
-        only be off the target.
-
-    A grasp passes when (a) its centre pixel ``(floor(x), floor(y))`` is in the image
-    and on the target's visible mask, (b) both jaw regions -- the jaw edges at +-w/2
-    along theta, ``jaw_px`` outward, full jaw length -- lie in the image and off the
-    target's mask (and off all objects if ``strict``), and (c) no other object's pixel
-    lies inside the rectangle (nothing between the jaws or on top of the target there).
-    """
-    g = np.asarray(grasps, np.float64).reshape(-1, 5)
-    n = len(g)
-    tid = np.broadcast_to(np.asarray(target_ids), (n,)).astype(np.int64)
-    inst = np.asarray(instance_map)
-    x, y, w, h, th = g.T
-    ux, uy = np.cos(th), np.sin(th)
-    vx, vy = -uy, ux
-    xs, ys = [x[:, None]], [y[:, None]]                           # the centre, then both jaws
-    a = np.linspace(0.0, jaw_px, 3)                               # outward from the jaw edge
-    b = np.linspace(-1.0, 1.0, 13)                                # along the jaw
-    for side in (-1.0, 1.0):
-        off = (w / 2)[:, None, None] + a[None, :, None]           # [G, A, 1]
-        along = (h / 2)[:, None, None] * b[None, None, :]         # [G, 1, B]
-        xs.append((x[:, None, None] + side * off * ux[:, None, None] + along * vx[:, None, None]).reshape(n, -1))
-        ys.append((y[:, None, None] + side * off * uy[:, None, None] + along * vy[:, None, None]).reshape(n, -1))
-    ai = np.linspace(-1.0, 1.0, 19)                               # inside the rectangle
-    bi = np.linspace(-1.0, 1.0, 7)
-    xs.append((x[:, None, None] + (w / 2)[:, None, None] * ai[None, :, None] * ux[:, None, None]
-               + (h / 2)[:, None, None] * bi[None, None, :] * vx[:, None, None]).reshape(n, -1))
-    ys.append((y[:, None, None] + (w / 2)[:, None, None] * ai[None, :, None] * uy[:, None, None]
-               + (h / 2)[:, None, None] * bi[None, None, :] * vy[:, None, None]).reshape(n, -1))
-    # One image lookup for every sample of every grasp; -1 = outside the image.
-    vals = _pixels(inst, np.concatenate(xs, 1), np.concatenate(ys, 1))
-    n_jaw = len(a) * len(b)
-    centre, jaws, inner = vals[:, 0], vals[:, 1:1 + 2 * n_jaw], vals[:, 1 + 2 * n_jaw:]
-    t = tid[:, None]
-    bad = (jaws < 0) | (jaws == t)
-    if strict:
-        bad |= jaws > 0
-    return (centre == tid) & ~bad.any(1) & ~((inner > 0) & (inner != t)).any(1)
-
-
-def _pixels(image: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    """``image`` at pixels ``(floor(px), floor(py))`` as int64, -1 outside the image."""
-    h_img, w_img = image.shape
-    col, row = np.floor(px).astype(np.int64), np.floor(py).astype(np.int64)
-    inside = (col >= 0) & (col < w_img) & (row >= 0) & (row < h_img)
-    vals = np.take(image.reshape(-1), np.where(inside, row * w_img + col, 0)).astype(np.int64)
-    vals[~inside] = -1
-    return vals
-
-
-def subsample(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
-    """Sorted indices of at most ``k`` of ``n`` items."""
-    if n <= k:
-        return np.arange(n)
-    return np.sort(rng.choice(n, k, replace=False))

@@ -53,6 +53,7 @@ exactly this path.
 from __future__ import annotations
 
 import argparse
+import atexit
 import dataclasses
 import functools
 import json
@@ -66,18 +67,13 @@ from typing import Sequence
 import numpy as np
 
 from jaxtog.affordances import AFFORDANCES, affordance_id
-from sim.labels import (GripperParams, Grasps3D, check_grasps, fit_to_mask, grasp_corners_text, object_grasps,
-                        project_grasps, subsample, written_grasps)
-from sim.objects import CATEGORIES, class_id, get_category, make_object
-from sim.scene import SceneConfig, SceneSpec, build_scene, scene_mjcf
+from sim.label_images import check_grasps, fit_to_mask, grasp_corners_text, project_grasps, subsample, written_grasps
+from sim.labels import GripperParams, Grasps3D, object_grasps
+from sim.objects import CATEGORIES, class_id, get_category
+from sim.scene import SceneConfig, SceneSpec, build_scene
+from sim.scene_encoding import _dumps, _png, _r6, _view_json, depth_png_mm
 
 VERSION = "1"
-TASKS: tuple[tuple[str, str], ...] = (
-    ("transport", ""), ("handover", "NOT grasp"), ("hammering", "grasp"), ("scooping", "NOT scoop"),
-    ("writing", "grasp"), ("screwing", "NOT screw"), ("cutting", "NOT cut"), ("filing", "NOT file"),
-    ("frying", "NOT fry"), ("loosening", "NOT loosen"), ("unscrewing", "NOT unscrew"),
-    ("holding", "NOT hold"), ("pouring", "NOT contain"), ("supporting", "NOT support"),
-)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,28 +163,6 @@ def _luts(model, spec: SceneSpec):
             bits |= 1 << (affordance_id(a) - 1)
         aff[g + 1] = bits
     return inst, cls, part, aff
-
-
-_PNG_FLAGS: dict[str, list[int]] = {}
-
-
-def _png(img: np.ndarray, kind: str = "label") -> bytes:
-    """PNG bytes of ``img``; ``kind`` (rgb, depth, label) picks the fastest filter for it.
-
-    zlib level 1 with run-length matching throughout; colour and label images use the
-    "up" row filter, depth the "sub" filter (smooth along rows: 2x faster and 6x smaller
-    than "up"). Older OpenCV builds lack the filter flag and use their default.
-    """
-    import cv2
-    if not _PNG_FLAGS:
-        base = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-        for k, f in (("rgb", "IMWRITE_PNG_FILTER_UP"), ("label", "IMWRITE_PNG_FILTER_UP"),
-                     ("depth", "IMWRITE_PNG_FILTER_SUB")):
-            _PNG_FLAGS[k] = base + ([cv2.IMWRITE_PNG_FILTER, getattr(cv2, f)] if hasattr(cv2, "IMWRITE_PNG_FILTER") else [])
-    ok, buf = cv2.imencode(".png", img, _PNG_FLAGS[kind])
-    if not ok:
-        raise OSError("PNG encoding failed")
-    return buf.tobytes()
 
 
 class _StageClock:
@@ -282,24 +256,6 @@ def render_scene(cfg: DatasetConfig, index: int, renderer, gripper: GripperParam
     return files, stats
 
 
-def _r6(a: np.ndarray) -> list:
-    """``round(v, 6)`` of every value (micrometres / micro-radians) as nested lists.
-
-    numpy's ``rint(v * 1e6) / 1e6`` is the same double as Python's correctly rounded
-    ``round(v, 6)`` unless ``v * 1e6`` lies within rounding error of a half; those few
-    go through ``round``.
-    """
-    a = np.asarray(a, np.float64)
-    p = a * 1e6
-    out = np.rint(p) / 1e6
-    with np.errstate(invalid="ignore"):          # inf and nan go through round()
-        tricky = ~(np.abs(p - np.floor(p) - 0.5) >= 1e-5) | ~(np.abs(p) < 2.0 ** 50)
-    if tricky.any():
-        out = out.copy()
-        out[tricky] = [round(v, 6) for v in a[tricky].tolist()]
-    return out.tolist()
-
-
 def _label_view(spec, view, inst_map, grasps3d, rng, cfg, gripper):
     """Honest image grasps of one view: ``(grasps [G, 5], meta list)`` in file order.
 
@@ -354,14 +310,6 @@ def _label_view(spec, view, inst_map, grasps3d, rng, cfg, gripper):
     return grasps, out_m
 
 
-def depth_png_mm(depth: np.ndarray) -> np.ndarray:
-    """``[H, W] float32`` metres -> ``uint16`` millimetres, rounded, saturating at 65535."""
-    mm = depth * np.float32(1000)
-    mm += np.float32(0.5)
-    np.minimum(mm, np.float32(65535), out=mm)
-    return mm.astype(np.uint16)
-
-
 def _encode(cfg, index, spec, views, labelled, luts, inst_maps=None):
     import cv2
     inst_lut, cls_lut, part_lut, aff_lut = luts
@@ -384,16 +332,6 @@ def _encode(cfg, index, spec, views, labelled, luts, inst_maps=None):
         files[f"grasp_meta/{stem}.json"] = _dumps({"image": f"{stem}.png", "grasps": meta}).encode()
         files[f"scene/{stem}.json"] = _view_json(common, spec, view).encode()
     return files
-
-
-def _dumps(obj) -> str:
-    return json.dumps(obj, separators=(",", ":"))
-
-
-def _view_json(common: str, spec: SceneSpec, view: str) -> str:
-    """The scene JSON of one view: the shared body serialised once, view fields prepended."""
-    head = _dumps({"view": view, "camera": spec.cameras[view].to_json()})
-    return head[:-1] + "," + common[1:]
 
 
 def write_sequence(out: Path, index: int, files: dict[str, bytes]) -> Path:
@@ -426,7 +364,21 @@ def _init_worker(width: int, height: int, pool_worker: bool = False) -> None:
     if _RENDERER is not None and (_RENDERER.width, _RENDERER.height) == (width, height):
         return
     from sim.render import SceneRenderer
+    first = _RENDERER is None
+    if not first:
+        _RENDERER.close()
     _RENDERER = SceneRenderer(width, height)
+    if first:
+        # after the context: EGL's own exit hook (registered by the first context) ends
+        # the display, and a context freed after that fails in its __del__
+        atexit.register(_close_renderer)
+
+
+def _close_renderer() -> None:
+    global _RENDERER
+    if _RENDERER is not None:
+        _RENDERER.close()
+        _RENDERER = None
 
 
 def _finish_scene(cfg: DatasetConfig, out: Path, scene: DrawnScene, stats: dict) -> dict:
@@ -532,9 +484,8 @@ def generate(out: str | Path, cfg: DatasetConfig, workers: int = 1, progress: bo
         bar.close()
     elapsed = time.perf_counter() - t0
     if reference and not (out / "reference" / "database.json").is_file():
-        global _RENDERER
-        if _RENDERER is None:
-            _init_worker(cfg.width, cfg.height)
+        from sim.reference_db import write_reference_database   # it imports this module
+        _init_worker(cfg.width, cfg.height)
         write_reference_database(out, cfg, _RENDERER)
     write_splits(out, cfg)
     _write_meta(out, cfg, complete=True)
@@ -586,111 +537,6 @@ def write_splits(out: Path, cfg: DatasetConfig) -> None:
          "train_ids": [class_id(c) for c in train], "held_out_ids": [class_id(c) for c in held]}, indent=1))
 
 
-# --------------------------------------------------------------------------- reference DB
-def reference_scene(cfg: DatasetConfig, category: str) -> SceneSpec:
-    """Instance 0 of ``category`` alone on the table, seen straight from above."""
-    from sim.scene import CameraSpec, object_instance, settle, spawn_orientation
-    from sim.objects.primitives import aabb
-    model = make_object(category, instance_seed(cfg, category, 0))
-    rest = np.asarray(get_category(category).rest[0][0])
-    lo, _ = aabb(model.geom_array().transformed(np.zeros(3), rest))
-    obj = object_instance(model, 1, (0.0, 0.0, -lo[2] + 0.002), rest)
-    lights = [{"pos": [0.3, -0.3, 2.0], "dir": [-0.15, 0.15, -1.0], "diffuse": [0.6] * 3,
-               "specular": [0.2] * 3, "castshadow": True, "directional": True}]
-    spec = SceneSpec(objects=[obj], cameras={}, lights=lights,
-                     headlight={"ambient": [0.3] * 3, "diffuse": [0.25] * 3},
-                     texture_seed=instance_seed(cfg, category, 0), scene_index=-1, seed=cfg.seed)
-    spec, _ = settle(spec, max_steps=300)
-    lo, hi = aabb(spec.objects[0].world_geoms())
-    centre = (lo + hi) / 2
-    extent = max(hi[0] - lo[0], (hi[1] - lo[1]) * cfg.width / cfg.height)
-    dist = max(0.25, 1.4 * extent / (2 * np.tan(np.radians(45) / 2)) * cfg.height / cfg.width + hi[2])
-    cam = CameraSpec("top", 45.0, cfg.width, cfg.height, np.array([centre[0], centre[1], dist]),
-                     np.eye(3))
-    return dataclasses.replace(spec, cameras={"top": cam})
-
-
-def write_reference_database(out: Path, cfg: DatasetConfig, renderer) -> Path:
-    """One reference image per category with object and affordance masks + the tasks."""
-    import cv2
-    from sim.render import compile_scene
-    ref = out / "reference"
-    ref.mkdir(parents=True, exist_ok=True)
-    objects = []
-    for c in CATEGORIES:
-        spec = reference_scene(cfg, c)
-        model, data = compile_scene(spec)
-        renderer.load(model, spec)
-        vr = renderer.render(data, "top")
-        inst, _, _, aff = _luts(model, spec)
-        mask = vr.lookup(inst) > 0
-        bits = vr.lookup(aff)
-        cv2.imwrite(str(ref / f"{c}.png"), cv2.cvtColor(vr.rgb, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(ref / f"{c}_mask.png"), mask.astype(np.uint8) * 255)
-        affs = []
-        for a in get_category(c).affordances:
-            m = (bits & (1 << (affordance_id(a) - 1))) > 0
-            cv2.imwrite(str(ref / f"{c}_{a}.png"), m.astype(np.uint8) * 255)
-            affs.append({"name": a, "mask_path": f"{c}_{a}.png"})
-        objects.append({"name": c, "img_path": f"{c}.png", "mask_path": f"{c}_mask.png", "affordances": affs})
-    db = {"objects": objects, "tasks": [{"name": n, "constraints": k} for n, k in TASKS]}
-    path = ref / "database.json"
-    path.write_text(json.dumps(db, indent=1))
-    return path
-
-
-# --------------------------------------------------------------------------- picture
-def contact_sheet(root: str | Path, out: str | Path, scenes: int = 4, size: int = 280,
-                  max_bytes: int = 300_000) -> Path:
-    """A PNG of a few scenes (masks, grasps, affordances) and every reference object.
-
-    Colours are reduced (k-means palette) until the file is under ``max_bytes``.
-    """
-    import cv2
-    from jaxtog import viz
-    from jaxtog.data.io import read_label_image
-    from jaxtog.data.ocid import OCIDGrasp
-    root = Path(root)
-    reader = OCIDGrasp(root, None)
-    tiles = []
-    for i in np.linspace(0, len(reader) - 1, min(scenes, len(reader))).round().astype(int):
-        s = reader[int(i)]
-        p = reader.paths(int(i))
-        bits = read_label_image(p["sequence"] / "affordance" / p["rgb"].name)
-        s.affordance_masks = np.stack([(bits >> k) & 1 > 0 for k in range(len(AFFORDANCES))])
-        tiles.append(viz.draw_sample(s, size=size, max_grasps=8, title=p["rgb"].name))
-    top = viz.make_grid(tiles, cols=2)
-    db = json.loads((root / "reference" / "database.json").read_text())
-    thumbs = []
-    for o in db["objects"]:
-        ref = root / "reference"
-        img = cv2.imread(str(ref / o["img_path"]))[..., ::-1]
-        aff = np.stack([cv2.imread(str(ref / a["mask_path"]), 0) > 127 for a in o["affordances"]])
-        full = np.zeros((len(AFFORDANCES),) + aff.shape[1:], bool)
-        for a, m in zip(o["affordances"], aff):
-            full[affordance_id(a["name"]) - 1] = m
-        pic = viz.overlay_affordances(img, full, alpha=0.45, legend=False)
-        pic = cv2.resize(pic, (top.shape[1] // 8 - 6, (top.shape[1] // 8 - 6) * 3 // 4), interpolation=cv2.INTER_AREA)
-        viz.put_label(pic, o["name"], (2, 2))
-        thumbs.append(pic)
-    strip = viz.make_grid(thumbs, cols=8)[:, :top.shape[1]]
-    strip = np.pad(strip, ((0, 0), (0, top.shape[1] - strip.shape[1]), (0, 0)), constant_values=255)
-    sheet = np.concatenate([top, strip], 0)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for k in (128, 64, 32, 16):
-        px = sheet.reshape(-1, 3).astype(np.float32)
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
-        cv2.setRNGSeed(0)
-        _, lab, centres = cv2.kmeans(px, k, None, crit, 1, cv2.KMEANS_PP_CENTERS)
-        small = centres.astype(np.uint8)[lab.ravel()].reshape(sheet.shape)
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(small[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9])
-        if ok and len(buf) <= max_bytes:
-            break
-    out.write_bytes(buf.tobytes())
-    return out
-
-
 # --------------------------------------------------------------------------- CLI
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m sim.make_dataset", description=__doc__.split("\n")[0])
@@ -730,6 +576,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"wrote {res['generated']} scenes to {a.out} in {res['seconds']:.1f} s "
           f"({cfg.scenes} total, views {','.join(views)})")
     if a.sheet:
+        from sim.contact_sheet import contact_sheet
         print(f"contact sheet: {contact_sheet(a.out, a.sheet)}")
     return 0
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from jaxtog.models import affcorrs as ac
-from jaxtog.models.extractors import log_bin, make_extractor, object_frame, flip_frame
+from jaxtog.models.classical_features import flip_frame, object_frame
+from jaxtog.models.extractors import log_bin, make_extractor
 
 UMD_I = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "UMD_i"
 

@@ -123,10 +123,10 @@ def _fake_rows(requests, success):
 
 def test_ground_truth_source_counts_label_quality(dataset):
     import argparse
-    from eval import sim_trials as st
+    from eval import sim_sources as ss
     from sim import trial_data as td
     imgs = td.discover_images(dataset)
-    src = st.GRASP_SOURCES["gt"](argparse.Namespace(gt_pose="image"))
+    src = ss.GRASP_SOURCES["gt"](argparse.Namespace(gt_pose="image"))
     reqs = src.requests(imgs, 5, np.random.default_rng(0))
     assert len(reqs) == 5 and all(r.grasp is not None for r in reqs)
     text, summary = src.report(_fake_rows(reqs, [True, True, True, False, True]))
@@ -155,10 +155,10 @@ class _StubPredictor:
 def test_gsmr_source_matches_detections_and_counts_table_iii(dataset, monkeypatch):
     import argparse
     import jaxtog.predict as jp
-    from eval import sim_trials as st
+    from eval import sim_sources as ss
     from sim import trial_data as td
     img = [i for i in td.discover_images(dataset) if i.stem.endswith("_top")][0]
-    ids, boxes = st.GSMRSource._instances(img)
+    ids, boxes = ss.GSMRSource._instances(img)
     assert len(ids) >= 2
     grasp = np.array([100.0, 100.0, 40.0, 15.0, 0.3])
     # instance 0: found; instance 1: the top detection is instance 0 (false positive);
@@ -170,7 +170,7 @@ def test_gsmr_source_matches_detections_and_counts_table_iii(dataset, monkeypatc
         seen.update(kw)
         return _StubPredictor(answers)
     monkeypatch.setattr(jp.GSMRPredictor, "from_workdir", classmethod(from_workdir))
-    src = st.GRASP_SOURCES["gsmr"](argparse.Namespace(workdir="unused", score_threshold=0.4))
+    src = ss.GRASP_SOURCES["gsmr"](argparse.Namespace(workdir="unused", score_threshold=0.4))
     assert seen == {"score_threshold": 0.4}
     reqs = src.requests([img], 0, np.random.default_rng(0))
     assert [p["detected"] for p in src.presentations] == [True] + [False] * (len(ids) - 1)
@@ -215,11 +215,11 @@ def test_bucket_layouts_merges_the_cheapest_pair_first():
 
 def test_build_groups_covers_every_request_once_with_fitting_layouts(dataset):
     import argparse
-    from eval import sim_trials as st
+    from eval import sim_sources as ss
     from sim import trial_data as td
     from sim import trials as tr
     imgs = td.discover_images(dataset)
-    reqs = st.GRASP_SOURCES["gt"](argparse.Namespace(gt_pose="image")).requests(imgs, 40, np.random.default_rng(1))
+    reqs = ss.GRASP_SOURCES["gt"](argparse.Namespace(gt_pose="image")).requests(imgs, 40, np.random.default_rng(1))
     builder = td.TrialBuilder(tr.default_config())
     groups = builder.build_groups(reqs, 3)
     assert 1 <= len(groups) <= 3

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from jaxtog.affordances import AFFORDANCES
-from sim.labels import (GripperParams, check_grasps, fit_to_mask, grasp_corners_text, object_grasps,
-                        written_grasps)
+from sim.label_images import check_grasps, fit_to_mask, grasp_corners_text, written_grasps
+from sim.labels import GripperParams, object_grasps
 from sim.objects import CATEGORIES, class_id, get_category, make_object
 from sim.objects.primitives import (aabb, axis_angle_quat, column_extent, geom_array, height_map,
                                     signed_distance, surface_normal)
@@ -229,7 +229,7 @@ def test_view_render_lookup_maps_geom_tables_to_pixels():
 
 
 def test_metadata_rounding_equals_python_round():
-    from sim.make_dataset import _r6
+    from sim.scene_encoding import _r6
     rng = np.random.default_rng(1)
     x = np.concatenate([rng.uniform(-700, 700, 20000), rng.uniform(-0.5, 0.5, 20000),
                         (np.arange(-2000, 2000) + 0.5) / 1e6,        # exact decimal halves

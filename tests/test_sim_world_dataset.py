@@ -56,7 +56,7 @@ def test_layout_and_ocid_reader_loads_everything_without_skips(dataset):
 
 def test_every_label_is_honest_and_matches_its_metadata(dataset):
     from jaxtog.data.ocid import OCIDGrasp
-    from sim.labels import check_grasps
+    from sim.label_images import check_grasps
     reader = OCIDGrasp(dataset, None, grasp_source="all")
     total = 0
     for i in range(len(reader)):
