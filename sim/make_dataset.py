@@ -71,7 +71,7 @@ from sim.label_images import check_grasps, fit_to_mask, grasp_corners_text, proj
 from sim.labels import GripperParams, Grasps3D, object_grasps
 from sim.objects import CATEGORIES, class_id, get_category
 from sim.scene import SceneConfig, SceneSpec, build_scene
-from sim.scene_encoding import _dumps, _png, _r6, _view_json, depth_png_mm
+from sim.scene_encoding import compact_json, depth_png_mm, png_bytes, round6, view_json
 
 VERSION = "1"
 
@@ -297,8 +297,8 @@ def _label_view(spec, view, inst_map, grasps3d, rng, cfg, gripper):
         rows = g2[starts[j] + keep]
         out_g.append(rows)
         # Rounded per field over all kept grasps at once, then one dict per grasp.
-        rect, centre, axis = _r6(rows), _r6(g3.centre[keep]), _r6(g3.axis[keep])
-        scalars = zip(*_r6(np.stack([getattr(g3, f)[keep] for f in ("opening", "jaw", "width", "top_z",
+        rect, centre, axis = round6(rows), round6(g3.centre[keep]), round6(g3.axis[keep])
+        scalars = zip(*round6(np.stack([getattr(g3, f)[keep] for f in ("opening", "jaw", "width", "top_z",
                                                                      "bottom_z", "grasp_z")])))
         for i, (k, (opening, jaw, width, top_z, bottom_z, grasp_z)) in enumerate(zip(keep.tolist(), scalars)):
             part = o.parts[int(g3.part[k])]
@@ -315,22 +315,22 @@ def _encode(cfg, index, spec, views, labelled, luts, inst_maps=None):
     inst_lut, cls_lut, part_lut, aff_lut = luts
     files: dict[str, bytes] = {}
     files["labels.txt"] = (",".join(str(o.class_id) for o in spec.objects) + "\n").encode()
-    common = _dumps({k: v for k, v in spec.to_json().items() if k not in ("view", "camera")})
+    common = compact_json({k: v for k, v in spec.to_json().items() if k not in ("view", "camera")})
     for view, vr in views.items():
         stem = f"{index:06d}_{view}"
-        files[f"rgb/{stem}.png"] = _png(cv2.cvtColor(vr.rgb, cv2.COLOR_RGB2BGR), "rgb")
-        files[f"depth/{stem}.png"] = _png(depth_png_mm(vr.depth), "depth")
+        files[f"rgb/{stem}.png"] = png_bytes(cv2.cvtColor(vr.rgb, cv2.COLOR_RGB2BGR), "rgb")
+        files[f"depth/{stem}.png"] = png_bytes(depth_png_mm(vr.depth), "depth")
         inst = inst_maps[view] if inst_maps is not None else vr.lookup(inst_lut)
         for sub, img in (("seg_mask_instances_combi", inst), ("seg_mask_labeled_combi", vr.lookup(cls_lut)),
                          ("parts", vr.lookup(part_lut)), ("affordance", vr.lookup(aff_lut))):
-            files[f"{sub}/{stem}.png"] = _png(img, "label")
+            files[f"{sub}/{stem}.png"] = png_bytes(img, "label")
         grasps, meta = labelled[view]
         files[f"Annotations/{stem}.txt"] = grasp_corners_text(grasps).encode()
         classes = np.array([m["class_id"] for m in meta], np.int64)
         for c in sorted(set(classes.tolist())):
             files[f"Annotations_per_class/{stem}/{c}/{stem}.txt"] = grasp_corners_text(grasps[classes == c]).encode()
-        files[f"grasp_meta/{stem}.json"] = _dumps({"image": f"{stem}.png", "grasps": meta}).encode()
-        files[f"scene/{stem}.json"] = _view_json(common, spec, view).encode()
+        files[f"grasp_meta/{stem}.json"] = compact_json({"image": f"{stem}.png", "grasps": meta}).encode()
+        files[f"scene/{stem}.json"] = view_json(common, spec, view).encode()
     return files
 
 

@@ -10,7 +10,7 @@ from sim.scene import SceneSpec
 _PNG_FLAGS: dict[str, list[int]] = {}
 
 
-def _png(img: np.ndarray, kind: str = "label") -> bytes:
+def png_bytes(img: np.ndarray, kind: str = "label") -> bytes:
     """PNG bytes of ``img``; ``kind`` (rgb, depth, label) picks the fastest filter for it.
 
     zlib level 1 with run-length matching throughout; colour and label images use the
@@ -29,7 +29,7 @@ def _png(img: np.ndarray, kind: str = "label") -> bytes:
     return buf.tobytes()
 
 
-def _r6(a: np.ndarray) -> list:
+def round6(a: np.ndarray) -> list:
     """``round(v, 6)`` of every value (micrometres / micro-radians) as nested lists.
 
     numpy's ``rint(v * 1e6) / 1e6`` is the same double as Python's correctly rounded
@@ -55,11 +55,12 @@ def depth_png_mm(depth: np.ndarray) -> np.ndarray:
     return mm.astype(np.uint16)
 
 
-def _dumps(obj) -> str:
+def compact_json(obj: object) -> str:
+    """JSON without spaces (the per-view files are many and small)."""
     return json.dumps(obj, separators=(",", ":"))
 
 
-def _view_json(common: str, spec: SceneSpec, view: str) -> str:
+def view_json(common: str, spec: SceneSpec, view: str) -> str:
     """The scene JSON of one view: the shared body serialised once, view fields prepended."""
-    head = _dumps({"view": view, "camera": spec.cameras[view].to_json()})
+    head = compact_json({"view": view, "camera": spec.cameras[view].to_json()})
     return head[:-1] + "," + common[1:]

@@ -229,12 +229,12 @@ def test_view_render_lookup_maps_geom_tables_to_pixels():
 
 
 def test_metadata_rounding_equals_python_round():
-    from sim.scene_encoding import _r6
+    from sim.scene_encoding import round6
     rng = np.random.default_rng(1)
     x = np.concatenate([rng.uniform(-700, 700, 20000), rng.uniform(-0.5, 0.5, 20000),
                         (np.arange(-2000, 2000) + 0.5) / 1e6,        # exact decimal halves
                         [0.0, -0.0, 1e-7, -4.9999995e-7, 123.4564995, np.inf, 1e300]])
-    got = _r6(x.reshape(-1, 1))
+    got = round6(x.reshape(-1, 1))
     want = [[round(v, 6)] for v in x.tolist()]
     assert [repr(a) for (a,) in got] == [repr(b) for (b,) in want]
 
