@@ -223,10 +223,12 @@ def draw_scene(cfg: DatasetConfig, index: int, renderer, gripper: GripperParams 
         clock.start()
         luts = _luts(model, spec)
         inst_maps = {v: vr.lookup(luts[0]) for v, vr in views.items()}
+        part_maps = {v: vr.lookup(luts[2]) for v, vr in views.items()}
         label_rng = np.random.default_rng([cfg.seed, index, attempt, 7])
         grasps3d = [object_grasps(o.world_geoms(), np.asarray(o.geom_parts()), o.instance_id, label_rng, gripper)
                     for o in spec.objects]
-        labelled = {v: _label_view(spec, v, inst_maps[v], grasps3d, label_rng, cfg, gripper) for v in cfg.views}
+        labelled = {v: _label_view(spec, v, inst_maps[v], part_maps[v], grasps3d, label_rng, cfg, gripper)
+                    for v in cfg.views}
         clock.stop("labels")
         if all(len(lv[0]) for lv in labelled.values()):
             break
@@ -256,11 +258,12 @@ def render_scene(cfg: DatasetConfig, index: int, renderer, gripper: GripperParam
     return files, stats
 
 
-def _label_view(spec, view, inst_map, grasps3d, rng, cfg, gripper):
+def _label_view(spec, view, inst_map, part_map, grasps3d, rng, cfg, gripper):
     """Honest image grasps of one view: ``(grasps [G, 5], meta list)`` in file order.
 
     Every object's grasps are projected and checked together; those whose jaws land on
-    the object's visible sides are fitted to its mask (per object) and checked again.
+    the object's visible sides are fitted to the mask of their part (``part_map``, codes
+    as in :func:`_luts`) and checked again against the instances.
     """
     cam = spec.cameras[view]
     objs = [g3 for g3 in grasps3d if len(g3)]
@@ -281,7 +284,11 @@ def _label_view(spec, view, inst_map, grasps3d, rng, cfg, gripper):
         for j in range(len(objs)):      # fit_to_mask's search reach is set per object
             sel = np.nonzero((redo >= starts[j]) & (redo < starts[j + 1]))[0]
             if len(sel):
-                fitted[sel] = fit_to_mask(g2[redo[sel]], inst_map, objs[j].instance_id, gripper.margin * f_px[sel])
+                # The label's own part: walked on the whole object, a handle grasp grew over
+                # the mug body beside it and was executed 10-36 mm off; now its jaw lands on
+                # the body and the check drops it.
+                part_code = objs[j].instance_id * 32 + objs[j].part[redo[sel] - starts[j]] + 1
+                fitted[sel] = fit_to_mask(g2[redo[sel]], part_map, part_code, gripper.margin * f_px[sel])
         fitted = written_grasps(fitted)
         good = check_grasps(fitted, inst_map, tid[redo]) & (fitted[:, 2] <= gripper.max_opening * f_px)
         g2[redo[good]] = fitted[good]

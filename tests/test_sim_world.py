@@ -170,6 +170,23 @@ def test_fit_to_mask_widens_only_when_a_jaw_is_on_the_object():
     assert check_grasps(f, inst, 1).all()
 
 
+def test_fitting_on_the_part_map_drops_a_grasp_whose_run_crosses_onto_another_part():
+    # A mug's handle (part code 33) beside its body (34), one instance: walked on the
+    # instance map the run spans both and the handle grasp is widened over the body and
+    # moved 4 px; walked on its own part's mask (as make_dataset does) it stays on the
+    # handle, its jaw then lies on the body, and the check drops it.
+    part = np.zeros((60, 80), np.int32)
+    part[20:40, 30:40], part[20:40, 40:48] = 33, 34
+    inst = np.where(part > 0, 1, 0)
+    g = np.array([[35.0, 30.0, 8.0, 8.0, 0.0]])
+    over_body = fit_to_mask(g, inst, 1, 3.0)
+    np.testing.assert_allclose(over_body[0, :3], [39.0, 30.0, 24.0], atol=0.5)
+    assert check_grasps(over_body, inst, 1).all()
+    own_part = fit_to_mask(g, part, 33, 3.0)
+    np.testing.assert_allclose(own_part[0, :3], [35.0, 30.0, 16.0], atol=0.5)
+    assert not check_grasps(own_part, inst, 1).any()
+
+
 def test_written_grasps_round_trip_the_rectangle_text():
     g = np.array([[100.1234, 50.98765, 30.5, 12.25, 0.3], [10.0, 20.0, 5.0, 2.0, -1.2]])
     text = grasp_corners_text(g)
