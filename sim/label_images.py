@@ -57,7 +57,8 @@ def fit_to_mask(grasps: np.ndarray, instance_map: np.ndarray, target_ids, margin
     opening axis (three lines across the jaw); when the run of mask pixels through the
     centre plus ``margin_px`` on each side is wider than the grasp, the grasp becomes
     that run plus margins, centred on it. Grasps whose run reaches the image border are
-    returned unchanged (the check rejects them).
+    returned unchanged (the check rejects them). ``instance_map`` may be any id map:
+    :mod:`sim.make_dataset` passes part codes, so a run stops where the label's part does.
     """
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     if len(g) == 0:

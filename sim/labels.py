@@ -17,8 +17,8 @@ Labels are made in 3D first, once per scene, then projected into every view:
    ball's single touch point lies well inside the trial pad (:func:`_ball_on_pad`).
 4. The rectangle (opening = width + 2 margin, jaw = h) is projected into the image at
    the object's top height; where an oblique view shows the object's sides under a jaw,
-   :func:`~sim.label_images.fit_to_mask` widens it to the visible run of the object
-   plus the margin. Corners are rounded as they are written.
+   :func:`~sim.label_images.fit_to_mask` widens it to the visible run of the label's
+   part plus the margin. Corners are rounded as they are written.
 5. :func:`~sim.label_images.check_grasps` keeps a label only if its centre pixel is on
    the object's visible mask, both jaw regions are off the object (and, strictly, off
    every object), and no other object shows between the jaws.
