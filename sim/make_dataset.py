@@ -73,7 +73,9 @@ from sim.objects import CATEGORIES, class_id, get_category
 from sim.scene import SceneConfig, SceneSpec, build_scene
 from sim.scene_encoding import compact_json, depth_png_mm, png_bytes, round6, view_json
 
-VERSION = "1"
+# Files and labels of this version; bump it when either changes: the default dataset
+# cache is keyed on it, and an interrupted run only resumes into its own version.
+VERSION = "2"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -463,7 +465,11 @@ def generate(out: str | Path, cfg: DatasetConfig, workers: int = 1, progress: bo
     out.mkdir(parents=True, exist_ok=True)
     meta_path = out / "dataset.json"
     if meta_path.is_file():
-        old = json.loads(meta_path.read_text()).get("config")
+        held = json.loads(meta_path.read_text())
+        if held.get("version") != VERSION:
+            raise ValueError(f"{out} holds a dataset of version {held.get('version')!r} ({meta_path}); this "
+                             f"code writes version {VERSION!r}: use another --out")
+        old = held.get("config")
         if old != cfg.to_json():
             raise ValueError(f"{out} holds a dataset made with other settings ({meta_path}: {old}); "
                              f"use another --out or the same settings ({cfg.to_json()})")

@@ -168,6 +168,11 @@ def test_same_seed_same_bytes_and_resume(dataset, tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         md.generate(copy, md.DatasetConfig(**{**CFG.to_json(), "views": ("top",), "seed": 6}), workers=1,
                     progress=False)
+    # ... nor into another version's files (older labels), whatever the settings.
+    meta = json.loads((copy / "dataset.json").read_text())
+    (copy / "dataset.json").write_text(json.dumps({**meta, "version": "1"}))
+    with pytest.raises(ValueError, match=r"version '1' \(.*dataset.json\)"):
+        md.generate(copy, CFG, workers=1, progress=False)
 
 
 def test_reference_database_loads(dataset):
