@@ -142,8 +142,9 @@ def sequence_name(index: int) -> str:
 
 
 # --------------------------------------------------------------------------- one scene
-def _luts(model, spec: SceneSpec):
-    """geom id -> instance id, class id, part code, affordance bits (index = geom + 1)."""
+def geom_luts(model, spec: SceneSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-geom tables ``[ngeom + 1]`` (index = geom + 1, 0 = nothing): instance id, class id,
+    part code (``instance_id * 32 + part index + 1``) and affordance bits."""
     n = model.ngeom + 1
     inst = np.zeros(n, np.uint8)
     cls = np.zeros(n, np.uint8)
@@ -223,7 +224,7 @@ def draw_scene(cfg: DatasetConfig, index: int, renderer, gripper: GripperParams 
         views = {v: renderer.render(data, v) for v in cfg.views}
         clock.stop("render")
         clock.start()
-        luts = _luts(model, spec)
+        luts = geom_luts(model, spec)
         inst_maps = {v: vr.lookup(luts[0]) for v, vr in views.items()}
         part_maps = {v: vr.lookup(luts[2]) for v, vr in views.items()}
         label_rng = np.random.default_rng([cfg.seed, index, attempt, 7])
@@ -265,7 +266,7 @@ def _label_view(spec, view, inst_map, part_map, grasps3d, rng, cfg, gripper):
 
     Every object's grasps are projected and checked together; those whose jaws land on
     the object's visible sides are fitted to the mask of their part (``part_map``, codes
-    as in :func:`_luts`) and checked again against the instances.
+    as in :func:`geom_luts`) and checked again against the instances.
     """
     cam = spec.cameras[view]
     objs = [g3 for g3 in grasps3d if len(g3)]

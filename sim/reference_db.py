@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxtog.affordances import affordance_id
-from sim.make_dataset import DatasetConfig, _luts, instance_seed
+from sim.make_dataset import DatasetConfig, geom_luts, instance_seed
 from sim.objects import CATEGORIES, get_category, make_object
 from sim.scene import SceneSpec
 
@@ -59,7 +59,7 @@ def write_reference_database(out: Path, cfg: DatasetConfig, renderer) -> Path:
         model, data = compile_scene(spec)
         renderer.load(model, spec)
         vr = renderer.render(data, "top")
-        inst, _, _, aff = _luts(model, spec)
+        inst, _, _, aff = geom_luts(model, spec)
         mask = vr.lookup(inst) > 0
         bits = vr.lookup(aff)
         cv2.imwrite(str(ref / f"{c}.png"), cv2.cvtColor(vr.rgb, cv2.COLOR_RGB2BGR))

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtog.models.extractors import _resize_mask, register
+from jaxtog.models.extractors import resize_masks, register
 from jaxtog.models.kmeans import l2_normalize
 
 
@@ -327,7 +327,7 @@ def _classical_descriptors(images: jnp.ndarray, masks: jnp.ndarray, config: Clas
     desc = jnp.concatenate([w * l2_normalize(x) for _, w, x in groups], axis=-1)
     look = [w * l2_normalize(x) for name, w, x in groups if name != "coords"] or [desc]
     look = jnp.concatenate(look, -1)
-    pooled = frame_pool(look, _resize_mask(masks, g), u, v)
+    pooled = frame_pool(look, resize_masks(masks, g), u, v)
     skew = _rbf_1d(jnp.clip(frame["skew"], -1.0, 1.0), -1.0, 1.0, 9)
     embed = jnp.concatenate([pooled, c.embed_skew_weight * l2_normalize(skew)], -1)
     return l2_normalize(desc), l2_normalize(embed)

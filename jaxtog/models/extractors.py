@@ -133,7 +133,7 @@ def grid_pool(desc: jnp.ndarray, masks: jnp.ndarray, cells: int = 4) -> jnp.ndar
     return l2_normalize(pooled.reshape(b, -1))
 
 
-def _resize_mask(masks: jnp.ndarray, g: int) -> jnp.ndarray:
+def resize_masks(masks: jnp.ndarray, g: int) -> jnp.ndarray:
     """``[B, S, S] bool -> [B, g, g] bool``: cell is object where most of it is."""
     b, s, _ = masks.shape
     f = s // g
