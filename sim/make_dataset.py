@@ -142,9 +142,14 @@ def sequence_name(index: int) -> str:
 
 
 # --------------------------------------------------------------------------- one scene
+def part_code(instance_id: int | np.ndarray, part_index: int | np.ndarray) -> int | np.ndarray:
+    """The ``parts/`` image value of a part: ``instance_id * 32 + part index + 1`` (0 = none)."""
+    return instance_id * 32 + part_index + 1
+
+
 def geom_luts(model, spec: SceneSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-geom tables ``[ngeom + 1]`` (index = geom + 1, 0 = nothing): instance id, class id,
-    part code (``instance_id * 32 + part index + 1``) and affordance bits."""
+    part code (:func:`part_code`) and affordance bits."""
     n = model.ngeom + 1
     inst = np.zeros(n, np.uint8)
     cls = np.zeros(n, np.uint8)
@@ -160,7 +165,7 @@ def geom_luts(model, spec: SceneSpec) -> tuple[np.ndarray, np.ndarray, np.ndarra
         pi = [p["name"] for p in o.parts].index(pname)
         inst[g + 1] = o.instance_id
         cls[g + 1] = o.class_id
-        part[g + 1] = o.instance_id * 32 + pi + 1
+        part[g + 1] = part_code(o.instance_id, pi)
         bits = 0
         for a in o.parts[pi]["affordances"]:
             bits |= 1 << (affordance_id(a) - 1)
@@ -195,6 +200,7 @@ class DrawnScene:
     labelled: dict              # view name -> (grasps [G, 5], meta list)
     luts: tuple                 # per-geom instance, class, part and affordance tables
     inst_maps: dict             # view name -> [H, W] uint8 instance ids
+    part_maps: dict             # view name -> [H, W] uint16 part codes
 
 
 def draw_scene(cfg: DatasetConfig, index: int, renderer, gripper: GripperParams = GripperParams()):
@@ -240,12 +246,13 @@ def draw_scene(cfg: DatasetConfig, index: int, renderer, gripper: GripperParams 
     stats = {"index": index, "objects": len(spec.objects), "attempts": attempt + 1,
              "grasps": sum(len(lv[0]) for lv in labelled.values()), "settle_steps": st["settle_steps"],
              "times": clock.wall, "cpu_times": clock.cpu}
-    return DrawnScene(index, spec, views, labelled, luts, inst_maps), stats
+    return DrawnScene(index, spec, views, labelled, luts, inst_maps, part_maps), stats
 
 
 def encode_scene(cfg: DatasetConfig, scene: DrawnScene) -> dict[str, bytes]:
     """The files of a drawn scene: path relative to its sequence folder -> bytes."""
-    return _encode(cfg, scene.index, scene.spec, scene.views, scene.labelled, scene.luts, scene.inst_maps)
+    return _encode(cfg, scene.index, scene.spec, scene.views, scene.labelled, scene.luts, scene.inst_maps,
+                   scene.part_maps)
 
 
 def render_scene(cfg: DatasetConfig, index: int, renderer, gripper: GripperParams = GripperParams()):
@@ -266,7 +273,7 @@ def _label_view(spec, view, inst_map, part_map, grasps3d, rng, cfg, gripper):
 
     Every object's grasps are projected and checked together; those whose jaws land on
     the object's visible sides are fitted to the mask of their part (``part_map``, codes
-    as in :func:`geom_luts`) and checked again against the instances.
+    as in :func:`part_code`) and checked again against the instances.
     """
     cam = spec.cameras[view]
     objs = [g3 for g3 in grasps3d if len(g3)]
@@ -290,8 +297,8 @@ def _label_view(spec, view, inst_map, part_map, grasps3d, rng, cfg, gripper):
                 # The label's own part: walked on the whole object, a handle grasp grew over
                 # the mug body beside it and was executed 10-36 mm off; now its jaw lands on
                 # the body and the check drops it.
-                part_code = objs[j].instance_id * 32 + objs[j].part[redo[sel] - starts[j]] + 1
-                fitted[sel] = fit_to_mask(g2[redo[sel]], part_map, part_code, gripper.margin * f_px[sel])
+                codes = part_code(objs[j].instance_id, objs[j].part[redo[sel] - starts[j]])
+                fitted[sel] = fit_to_mask(g2[redo[sel]], part_map, codes, gripper.margin * f_px[sel])
         fitted = written_grasps(fitted)
         good = check_grasps(fitted, inst_map, tid[redo]) & (fitted[:, 2] <= gripper.max_opening * f_px)
         g2[redo[good]] = fitted[good]
@@ -309,7 +316,7 @@ def _label_view(spec, view, inst_map, part_map, grasps3d, rng, cfg, gripper):
         # Rounded per field over all kept grasps at once, then one dict per grasp.
         rect, centre, axis = round6(rows), round6(g3.centre[keep]), round6(g3.axis[keep])
         scalars = zip(*round6(np.stack([getattr(g3, f)[keep] for f in ("opening", "jaw", "width", "top_z",
-                                                                     "bottom_z", "grasp_z")])))
+                                                                       "bottom_z", "grasp_z")])))
         for i, (k, (opening, jaw, width, top_z, bottom_z, grasp_z)) in enumerate(zip(keep.tolist(), scalars)):
             part = o.parts[int(g3.part[k])]
             out_m.append({"instance_id": o.instance_id, "class_id": o.class_id, "category": o.category,
@@ -320,9 +327,9 @@ def _label_view(spec, view, inst_map, part_map, grasps3d, rng, cfg, gripper):
     return grasps, out_m
 
 
-def _encode(cfg, index, spec, views, labelled, luts, inst_maps=None):
+def _encode(cfg, index, spec, views, labelled, luts, inst_maps, part_maps):
     import cv2
-    inst_lut, cls_lut, part_lut, aff_lut = luts
+    _, cls_lut, _, aff_lut = luts
     files: dict[str, bytes] = {}
     files["labels.txt"] = (",".join(str(o.class_id) for o in spec.objects) + "\n").encode()
     common = compact_json({k: v for k, v in spec.to_json().items() if k not in ("view", "camera")})
@@ -330,9 +337,9 @@ def _encode(cfg, index, spec, views, labelled, luts, inst_maps=None):
         stem = f"{index:06d}_{view}"
         files[f"rgb/{stem}.png"] = png_bytes(cv2.cvtColor(vr.rgb, cv2.COLOR_RGB2BGR), "rgb")
         files[f"depth/{stem}.png"] = png_bytes(depth_png_mm(vr.depth), "depth")
-        inst = inst_maps[view] if inst_maps is not None else vr.lookup(inst_lut)
-        for sub, img in (("seg_mask_instances_combi", inst), ("seg_mask_labeled_combi", vr.lookup(cls_lut)),
-                         ("parts", vr.lookup(part_lut)), ("affordance", vr.lookup(aff_lut))):
+        for sub, img in (("seg_mask_instances_combi", inst_maps[view]),
+                         ("seg_mask_labeled_combi", vr.lookup(cls_lut)),
+                         ("parts", part_maps[view]), ("affordance", vr.lookup(aff_lut))):
             files[f"{sub}/{stem}.png"] = png_bytes(img, "label")
         grasps, meta = labelled[view]
         files[f"Annotations/{stem}.txt"] = grasp_corners_text(grasps).encode()
