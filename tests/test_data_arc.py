@@ -1,47 +1,10 @@
 """ARC 2017 image-matching reader on a fixture tree in the authors' layout."""
-from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
 
 from jaxtog.data import io
 from jaxtog.data.arc import arc_segments, known_objects, load_arc, read_candidates, read_observed
-
-
-def _img(path: Path, h: int, w: int, value: int) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), np.full((h, w, 3), value, np.uint8))
-
-
-def _tree(tmp_path: Path) -> Path:
-    """data/ with 2 known objects (Bottle, cup) and 1 novel (Duck) at test time."""
-    root = tmp_path / "data"
-    lines = {k: [] for k in ("train-imgs", "train-labels", "train-product-imgs", "train-product-labels",
-                             "test-imgs", "test-labels", "test-product-imgs", "test-product-labels")}
-    for label, name in ((1, "Bottle"), (2, "cup")):
-        (root / "train-item-data" / name).mkdir(parents=True)
-        for i in range(2):
-            _img(root / "train-imgs" / name / f"{i}.png", 480, 640, 10 * label + i)
-            lines["train-imgs"].append(f"data/train-imgs/{name}/{i}.png")       # authors' form
-            lines["train-labels"].append(str(label))
-        _img(root / "train-product-imgs" / name / "p.png", 60, 40, 100 + label)
-        lines["train-product-imgs"].append(f"train-product-imgs/{name}/p.png")  # relative to root
-        lines["train-product-labels"].append(str(label))
-    test_names = ["Bottle", "Duck", "cup"]      # sorted: label 1 Bottle, 2 Duck, 3 cup
-    for label, name in enumerate(test_names, start=1):
-        (root / "test-item-data" / name).mkdir(parents=True)
-        _img(root / "test-imgs" / f"{name}.png", 480, 640, 50 + label)
-        lines["test-imgs"].append(f"data/test-imgs/{name}.png")
-        lines["test-labels"].append(str(label))
-        for j in range(2):
-            _img(root / "test-product-imgs" / name / f"{j}.png", 30, 50, 150 + label)
-            lines["test-product-imgs"].append(str(root / "test-product-imgs" / name / f"{j}.png"))  # absolute
-            lines["test-product-labels"].append(str(label))
-    for key, vals in lines.items():
-        (root / f"{key}.txt").write_text("\n".join(vals) + "\n")
-    (root / "test-other-objects-list.txt").write_text("1,2,0\n2 3 1\n3,1,0\n")
-    return root
+from reader_fixtures import arc_image as _img, write_arc_tree as _tree
 
 
 def test_train_split(tmp_path):

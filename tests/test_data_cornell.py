@@ -1,7 +1,6 @@
 """Cornell reader: the pcd0100 round trip and broken files, on fixture trees."""
 import math
 
-import cv2
 import numpy as np
 import pytest
 
@@ -9,21 +8,8 @@ from jaxtog.data import io
 from jaxtog.data.cornell import Cornell, read_pcd_depth
 from jaxtog.geometry import grasp_to_corners
 
-FIRST = "253 319.7\n309 324\n307 350\n251 345.7\n"
-SECOND = "100.5 200\n100.5 240\n90 240\n90 200\n"        # opening straight down
-
-
-def _write(root, num=100, pos=FIRST + SECOND, neg="1 1\n5 1\n5 3\n1 3\n", image=True, pcd=None):
-    d = root / "01"
-    d.mkdir(parents=True, exist_ok=True)
-    if image:
-        cv2.imwrite(str(d / f"pcd{num:04d}r.png"), np.full((480, 640, 3), 90, np.uint8))
-    (d / f"pcd{num:04d}cpos.txt").write_text(pos)
-    if neg is not None:
-        (d / f"pcd{num:04d}cneg.txt").write_text(neg)
-    if pcd is not None:
-        (d / f"pcd{num:04d}.txt").write_text(pcd)
-    return d
+from reader_fixtures import CORNELL_FIRST as FIRST, CORNELL_SECOND as SECOND
+from reader_fixtures import write_cornell as _write
 
 
 def test_pcd0100_first_rectangle_round_trip(tmp_path):

@@ -1,7 +1,6 @@
 """Jacquard reader: theta sign, units and broken files, on fixture trees."""
 import math
 
-import cv2
 import numpy as np
 import pytest
 
@@ -9,20 +8,7 @@ from jaxtog.data import io
 from jaxtog.data.jacquard import Jacquard, read_grasps, write_grasps
 from jaxtog.geometry import grasp_to_corners
 
-H, W = 48, 64
-
-
-def _write(root, grasps="30;20;30;16;6\n10.5;12;-90;8;4\n", mask_size=(H, W), depth=True, name="0_abc"):
-    d = root / "Jacquard_Dataset_0" / "abc"
-    d.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(d / f"{name}_RGB.png"), np.full((H, W, 3), 30, np.uint8))
-    mask = np.zeros(mask_size, np.uint8)
-    mask[10:30, 15:45] = 255
-    cv2.imwrite(str(d / f"{name}_mask.png"), mask)
-    if depth:
-        cv2.imwrite(str(d / f"{name}_perfect_depth.tiff"), np.full((H, W), 1.25, np.float32))
-    (d / f"{name}_grasps.txt").write_text(grasps)
-    return d
+from reader_fixtures import H, W, write_jacquard as _write
 
 
 def test_theta_sign_and_fields(tmp_path):

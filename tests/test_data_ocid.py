@@ -1,6 +1,5 @@
 """OCID-grasp reader on hand-written fixture trees in the real layout, broken ones included."""
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -10,52 +9,8 @@ from jaxtog.data import io
 from jaxtog.data.ocid import (OCID_CLASSES, OCIDGrasp, object_wise_split, read_split,
                               write_class_names, write_ocid_image)
 
-H, W = 48, 64
-SEQ = "ARID20/table/top/seq08"
-
-
-def _rect(x0, y0, x1, y1, x2, y2, x3, y3):
-    return f"{x0} {y0}\n{x1} {y1}\n{x2} {y2}\n{x3} {y3}\n"
-
-
-def _instances():
-    inst = np.zeros((H, W), np.uint8)
-    inst[5:20, 5:25] = 1      # ball
-    inst[25:45, 30:60] = 2    # coffee_mug
-    inst[5:15, 40:60] = 3     # a second ball
-    return inst
-
-
-def _write_tree(root: Path, names=("result_a.png", "result_b.png")):
-    seq = root / SEQ
-    for sub in ("rgb", "depth", "seg_mask_instances_combi", "seg_mask_labeled_combi", "Annotations"):
-        (seq / sub).mkdir(parents=True, exist_ok=True)
-    inst = _instances()
-    sem = np.array([0, 2, 8, 2], np.uint8)[inst]
-    rgb = np.zeros((H, W, 3), np.uint8)
-    rgb[..., 2] = 255                                   # blue in RGB
-    for name in names:
-        cv2.imwrite(str(seq / "rgb" / name), rgb[..., ::-1])
-        cv2.imwrite(str(seq / "depth" / name), np.full((H, W), 1234, np.uint16))
-        cv2.imwrite(str(seq / "seg_mask_instances_combi" / name), inst)
-        cv2.imwrite(str(seq / "seg_mask_labeled_combi" / name), sem)
-    (seq / "labels.txt").write_text("2,8,2\n")
-    in1 = _rect(10, 12, 20, 12, 20, 16, 10, 16)             # centre (15, 14): ball 1, theta 0
-    in3 = _rect(50, 6, 50, 14, 46, 14, 46, 6)               # centre (48, 10): ball 3, opening down
-    in2 = _rect(40, 30, 50, 40, 46, 44, 36, 34)             # centre (43, 37): the mug
-    nan = "nan nan\nnan nan\nnan nan\nnan nan\n"
-    outside = _rect(1, 1, 3, 1, 3, 2, 1, 2)                  # background
-    pc = seq / "Annotations_per_class" / "result_a"
-    (pc / "2").mkdir(parents=True)
-    (pc / "8").mkdir()
-    (pc / "2" / "result_a.txt").write_text(in1 + nan + in3 + outside + in2)   # in2 is not a ball
-    (pc / "8" / "result_a.txt").write_text(in2)
-    for name in names:
-        (seq / "Annotations" / f"{Path(name).stem}.txt").write_text(in1 + nan + in3 + outside + in2)
-    (seq / "notes.txt").write_text("extra files are ignored\n")
-    (root / "data_split").mkdir(exist_ok=True)
-    (root / "data_split" / "training_0.txt").write_text("".join(f"{SEQ},{n}\n" for n in names) + "\n")
-    return seq
+from reader_fixtures import H, W, OCID_SEQ as SEQ, ocid_instances as _instances
+from reader_fixtures import rect as _rect, write_ocid_tree as _write_tree
 
 
 @pytest.fixture()

@@ -1,5 +1,4 @@
 """UMD (full tools set) reader on fixture trees: label ids, splits, broken files."""
-import cv2
 import numpy as np
 import pytest
 import scipy.io
@@ -7,24 +6,7 @@ import scipy.io
 from jaxtog.data import io
 from jaxtog.data.umd import UMD, UMD_CATEGORIES, read_label_mat
 
-H, W = 48, 64
-
-
-def _label():
-    lab = np.zeros((H, W), np.uint8)
-    lab[10:20, 10:30] = 1         # grasp (handle)
-    lab[20:30, 10:30] = 2         # cut (blade)
-    return lab
-
-
-def _frame(root, obj="knife_01", frame="00000001", label=True, lab=None, depth_size=(H, W)):
-    d = root / "tools" / obj
-    d.mkdir(parents=True, exist_ok=True)
-    stem = d / f"{obj}_{frame}"
-    cv2.imwrite(f"{stem}_rgb.jpg", np.full((H, W, 3), 128, np.uint8))
-    cv2.imwrite(f"{stem}_depth.png", np.full(depth_size, 700, np.uint16))
-    if label:
-        scipy.io.savemat(f"{stem}_label.mat", {"gt_label": _label() if lab is None else lab})
+from reader_fixtures import H, W, umd_label as _label, write_umd_frame as _frame
 
 
 def test_frames_labels_and_splits(tmp_path):

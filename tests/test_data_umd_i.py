@@ -1,7 +1,6 @@
 """UMD_i reader: the real 94 objects, and broken fixture folders."""
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -10,6 +9,7 @@ from jaxtog.data import io
 from jaxtog.data.umd_i import (UMD_I_AFFORDANCE_CLASSES, UMD_I_CLASS_AFFORDANCES, affordance_classes,
                                class_affordance_differences, class_affordances_from_labels,
                                load_umd_i, load_umd_i_object)
+from reader_fixtures import write_umd_i_object as _write_object
 
 UMD_I = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "UMD_i"
 
@@ -59,26 +59,6 @@ def test_class_affordance_lists(umd_i):
     assert labels["knife"] == ("grasp", "cut")
     # The one disagreement: the README says ladles scoop, their labels say contain.
     assert class_affordance_differences(umd_i) == {"ladle": {"readme_only": ("scoop",), "labels_only": ("contain",)}}
-
-
-def _write_object(folder: Path, h=48, w=64, mask_size=None, rank_shape=None, skip=()):
-    folder.mkdir(parents=True)
-    stem = folder / f"{folder.name}_00000001"
-    rgb = np.zeros((h, w, 3), np.uint8)
-    rgb[..., 0] = 200                                       # red in RGB
-    mask = np.zeros(mask_size or (h, w), np.uint8)
-    mask[10:30, 20:40] = 255
-    rank = np.full(rank_shape or (h, w, 7), 9, np.uint8)
-    rank[10:20, 20:40, 0] = 1                                # grasp
-    rank[20:30, 20:40, 1] = 1                                # cut
-    rank[20:30, 20:40, 2] = 2                                # rank 2 is not "has"
-    files = {"rgb.jpg": lambda p: cv2.imwrite(str(p), rgb[..., ::-1]),
-             "mask.jpg": lambda p: cv2.imwrite(str(p), mask),
-             "depth.png": lambda p: cv2.imwrite(str(p), np.full((h, w), 750, np.uint16)),
-             "label_rank.npy": lambda p: np.save(p, rank)}
-    for suffix, write in files.items():
-        if suffix not in skip:
-            write(Path(f"{stem}_{suffix}"))
 
 
 def test_fixture_object(tmp_path):

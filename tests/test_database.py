@@ -1,64 +1,15 @@
 """Object/task database: masks for "", "a", "NOT a", and every validation error."""
 import json
 import re
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 from jaxtog.database import (DatabaseError, database_to_dict, load_database, parse_constraint,
                              reference_image, reference_mask, task_applies)
 
-H, W = 24, 32
-
-
-def _masks():
-    obj = np.zeros((H, W), bool)
-    obj[4:20, 4:28] = True
-    handle = np.zeros((H, W), bool)
-    handle[4:20, 4:12] = True          # grasp part: left third
-    head = np.zeros((H, W), bool)
-    head[4:20, 20:28] = True           # pound part: right end
-    return obj, handle, head
-
-
-def _write_png(path: Path, arr: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if arr.dtype == bool:
-        arr = arr.astype(np.uint8) * 255
-    assert cv2.imwrite(str(path), arr)
-
-
-def _build(tmp_path: Path, mutate=None) -> Path:
-    """A valid two-object database under tmp_path/db; ``mutate(data, root)`` breaks it."""
-    root = tmp_path / "db"
-    obj, handle, head = _masks()
-    img = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    _write_png(root / "hammer.png", img)
-    _write_png(root / "masks" / "hammer_mask.png", obj)
-    _write_png(root / "masks" / "hammer_grasp.png", handle)
-    _write_png(root / "masks" / "hammer_pound.png", head)
-    _write_png(root / "box.png", img)
-    _write_png(root / "masks" / "box_mask.png", obj)
-    data = {
-        "objects": [
-            {"name": "hammer", "img_path": "hammer.png", "mask_path": "masks/hammer_mask.png",
-             "affordances": [{"name": "grasp", "mask_path": "masks/hammer_grasp.png"},
-                             {"name": "pound", "mask_path": "masks/hammer_pound.png"}]},
-            {"name": "box", "img_path": "box.png", "mask_path": "masks/box_mask.png", "affordances": []},
-        ],
-        "tasks": [
-            {"name": "transport", "constraints": ""},
-            {"name": "hammering", "constraints": "grasp"},
-            {"name": "handover", "constraints": "NOT grasp"},
-        ],
-    }
-    if mutate is not None:
-        mutate(data, root)
-    path = root / "database.json"
-    path.write_text(json.dumps(data, indent=1))
-    return path
+from reader_fixtures import DB_H as H, DB_W as W, database_masks as _masks
+from reader_fixtures import write_database as _build, write_png as _write_png
 
 
 @pytest.fixture
