@@ -10,7 +10,8 @@ from jaxtog.data.io import DatasetError
 from jaxtog.data.ocid import OCIDGrasp, read_class_names
 from sim import composite
 from sim.composite import CompositeConfig, load_crops, occlusion_ok, paste, transform_object
-from test_data_umd_i import UMD_I, _write_object
+from reader_fixtures import write_umd_i_object as _write_object
+from test_data_umd_i import UMD_I
 
 # bowl, knife, mug, turner (= spatula) are in the synthetic world; pot, shears are not.
 CATEGORIES = ("bowl", "knife", "mug", "pot", "shears", "turner")
