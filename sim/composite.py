@@ -27,6 +27,11 @@ is left out of the scene (counted in ``composite.json``). A scene that would end
 fewer than ``--min-objects`` objects is an error. Same seed, same files (scene ``i`` is
 seeded by ``(seed, i)``).
 
+Categories: the 16 UMD_i names. ``in_synthetic`` marks those the synthetic world
+(:data:`sim.objects.CATEGORIES`) also has, by exact name or through
+:data:`SYNTHETIC_ALIASES` (turner = spatula): 12 of 16; pot, shears, shovel and
+tenderizer are not in it. An evaluation reports the two groups separately.
+
 Layout (what :class:`jaxtog.data.ocid.OCIDGrasp` reads, written by
 :func:`jaxtog.data.ocid.write_ocid_image`, plus the extras)::
 
@@ -41,9 +46,10 @@ Layout (what :class:`jaxtog.data.ocid.OCIDGrasp` reads, written by
         seg_mask_labeled_combi/<i:06d>.png    class id per pixel
         labels.txt                      class id of instance 1..n
         Annotations/<i:06d>.txt         empty: no grasp labels
-        composite/<i:06d>.json          table texture, and per instance: UMD_i source
-                                        folder, category, scale, angle, flip, offset,
-                                        pasted / visible pixels
+        composite/<i:06d>.json          table texture, zoom, and per instance: UMD_i
+                                        source folder, category, scale, angle (deg,
+                                        counter-clockwise), flip, offset (patch top-left
+                                        x, y), patch size, pasted / visible pixels
     DIR/composite.json                  settings, seed, source path, test_only, and per
                                         category its id, crop count, instance count and
                                         in_synthetic (also in sim.objects' world or not)
