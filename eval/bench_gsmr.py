@@ -5,6 +5,8 @@ batch-1 inference latency, in one command. Prints one JSON line.
     python -m eval.bench_gsmr --batch-size 16 --steps 10
     python -m eval.bench_gsmr --config tiny --steps 2          # CPU smoke test
     python -m eval.bench_gsmr --data DIR                       # + host input pipeline images/s
+    python -m eval.bench_gsmr --profile /tmp/prof              # + a profiler trace of 3 steps and
+                                                               #   where their device time goes
 
 What is timed (warm-up and compilation excluded, a few timed steps each):
 
@@ -110,7 +112,8 @@ def torch_baseline_subprocess(args, height: int, width: int, dtype: str) -> dict
 
 
 # ============================================================================ ours
-def bench_train(config: dict, batch_size: int, steps: int, warmup: int) -> tuple[dict[str, Any], Any]:
+def bench_train(config: dict, batch_size: int, steps: int, warmup: int,
+                profile_dir: str | None = None, profile_steps: int = 3) -> tuple[dict[str, Any], Any]:
     import jax
     from jaxtog.models.gsmr import dummy_batch
     from train import gsmr, loop
@@ -139,13 +142,44 @@ def bench_train(config: dict, batch_size: int, steps: int, warmup: int) -> tuple
     jax.block_until_ready((state, m))
     dt = time.perf_counter() - t0
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
-    return {"images_per_s": batch_size * steps / dt, "step_ms": 1000 * dt / steps,
-            "init_s": t_init, "compile_and_warmup_s": t_compile, "loss": float(m["loss"]),
-            "finite": bool(m["finite"] > 0), "params_m": n_params / 1e6, "devices": mesh.size,
-            "dtype": mcfg.dtype}, state
+    res = {"images_per_s": batch_size * steps / dt, "step_ms": 1000 * dt / steps,
+           "init_s": t_init, "compile_and_warmup_s": t_compile, "loss": float(m["loss"]),
+           "finite": bool(m["finite"] > 0), "params_m": n_params / 1e6, "devices": mesh.size,
+           "dtype": mcfg.dtype}
+    if profile_dir:
+        (state, _), res["profile"] = profile_calls(step, (state, batch), profile_dir, "train_step",
+                                                   profile_steps, carry=0)
+    return res, state
 
 
-def bench_detect(config: dict, state, iters: int) -> dict[str, Any]:
+def profile_calls(jitted, args: tuple, out_dir: str, name: str, n: int, carry: int | None = None):
+    """Trace ``n`` calls of the (already compiled) ``jitted(*args)`` into ``out_dir/name``,
+    write its compiled HLO beside the trace, and return ``(args, summary)``:
+    :func:`eval.profile_summary.summarize` of the trace (its table goes to stderr).
+    ``carry``: the index of a donated argument that each call's first output replaces
+    (the train state)."""
+    import gzip
+    import jax
+    from eval import profile_summary
+
+    d = Path(out_dir) / name
+    d.mkdir(parents=True, exist_ok=True)
+    # The HLO first (a compile-cache hit), before donation consumes the arguments.
+    hlo = jitted.lower(*args).compile().as_text()
+    (d / "module.hlo.txt.gz").write_bytes(gzip.compress(hlo.encode()))
+    args = list(args)
+    with jax.profiler.trace(str(d), create_perfetto_trace=True):
+        for _ in range(n):
+            out = jitted(*args)
+            if carry is not None:
+                args[carry] = out[0]
+        jax.block_until_ready(out)
+    summary = profile_summary.summarize(d, hlo, n)
+    print(profile_summary.format_summary(summary, name), file=sys.stderr)
+    return tuple(args), summary
+
+
+def bench_detect(config: dict, state, iters: int, profile_dir: str | None = None) -> dict[str, Any]:
     import jax
     from jaxtog.models.gsmr import GSMRCNN, dummy_batch
     from train import gsmr
@@ -164,8 +198,11 @@ def bench_detect(config: dict, state, iters: int) -> dict[str, Any]:
         t = time.perf_counter()
         jax.block_until_ready(detect(variables, scene, target))
         times.append(time.perf_counter() - t)
-    return {"latency_ms_median": 1000 * float(np.median(times)), "latency_ms_mean": 1000 * float(np.mean(times)),
-            "compile_s": t_compile, "iters": iters}
+    res = {"latency_ms_median": 1000 * float(np.median(times)), "latency_ms_mean": 1000 * float(np.mean(times)),
+           "compile_s": t_compile, "iters": iters}
+    if profile_dir:
+        _, res["profile"] = profile_calls(detect, (variables, scene, target), profile_dir, "detect_b1", 10)
+    return res
 
 
 def bench_pipeline(config: dict, root: str, batches: int) -> dict[str, Any]:
@@ -204,6 +241,9 @@ def parse_args(argv):
     ap.add_argument("--data", help="also time the host input pipeline on this OCID-layout folder")
     ap.add_argument("--pipeline-batches", type=int, default=20)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--profile", metavar="DIR", help="also trace a few training steps and detect calls here "
+                    "(JAX profiler, perfetto) and print where their device time goes")
+    ap.add_argument("--profile-steps", type=int, default=3)
     ap.add_argument("--torch-only", choices=("bfloat16", "float32"), help=argparse.SUPPRESS)
     ap.add_argument("--size", type=int, nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--torch-device", default="cuda", help=argparse.SUPPRESS)
@@ -237,11 +277,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     import jax
     result["device"] = f"{jax.device_count()} x {jax.devices()[0].device_kind}"
     print(f"ours: {mcfg.backbone} {h}x{w} batch {args.batch_size} on {result['device']} ...", file=sys.stderr)
-    train_res, state = bench_train(config, args.batch_size, args.steps, args.warmup)
+    train_res, state = bench_train(config, args.batch_size, args.steps, args.warmup, args.profile,
+                                   args.profile_steps)
     result["train"] = train_res
-    print(f"  {train_res}", file=sys.stderr)
-    result["detect_b1"] = bench_detect(config, state, args.infer_iters)
-    print(f"  detect {result['detect_b1']}", file=sys.stderr)
+    print(f"  { {k: v for k, v in train_res.items() if k != 'profile'} }", file=sys.stderr)
+    result["detect_b1"] = bench_detect(config, state, args.infer_iters, args.profile)
+    print(f"  detect { {k: v for k, v in result['detect_b1'].items() if k != 'profile'} }", file=sys.stderr)
     if baselines:
         result["torchvision"] = baselines
         ref = baselines.get("bfloat16", {}).get("images_per_s")

@@ -46,6 +46,7 @@ def box_regression_loss(pred: jax.Array, target: jax.Array, weight: jax.Array) -
     return jnp.sum(l * w) / jnp.maximum(jnp.sum(w) * pred.shape[-1], 1.0)
 
 
+@jax.named_scope("mask_loss")   # names its ops in profiles (eval.profile_summary)
 def mask_loss(logits: jax.Array, targets: jax.Array, weight: jax.Array) -> jax.Array:
     """Per-pixel BCE, mean over pixels of rows with ``weight``:
     ``logits [P, M, M]``, ``targets [P, M, M]``, ``weight [P]``."""
@@ -75,6 +76,7 @@ def closest_grasp(pred: jax.Array, gt: jax.Array, gt_valid: jax.Array) -> tuple[
     return chosen, idx
 
 
+@jax.named_scope("grasp_loss")   # names its ops in profiles (eval.profile_summary)
 def grasp_loss(pred: jax.Array, gt: jax.Array, gt_valid: jax.Array, weight: jax.Array) -> jax.Array:
     """Smooth-L1 against the closest GT grasp, theta error wrapped onto [-pi/2, pi/2).
 

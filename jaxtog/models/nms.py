@@ -99,6 +99,7 @@ def top_detections(boxes: jax.Array, scores: jax.Array, valid: jax.Array, iou_th
     return batched_nms(boxes, scores, iou_threshold, max_detections, ok)
 
 
+@jax.named_scope("select_detections")   # names its ops in profiles (eval.profile_summary)
 def select_detections(cls_logits: jax.Array, box_deltas: jax.Array, rois: jax.Array, roi_valid: jax.Array,
                       image_hw: tuple[int, int], box_weights, iou_threshold: float, score_threshold: float,
                       max_detections: int, target_class: int = 1):

@@ -45,6 +45,7 @@ def _axis_samples(lo: jax.Array, hi: jax.Array, size: jax.Array, out: int, ratio
     return low.astype(jnp.int32), high.astype(jnp.int32), w_low, w_high
 
 
+@jax.named_scope("roi_align")   # names its ops in profiles (eval.profile_summary)
 def roi_align_flat(flat: jax.Array, base: jax.Array, height: jax.Array, width: jax.Array,
                    boxes: jax.Array, scale: jax.Array, output_size: int,
                    sampling_ratio: int = 2, dtype=None) -> jax.Array:

@@ -66,6 +66,7 @@ def propose_one(logits: jax.Array, deltas: jax.Array, anchors: jax.Array, height
     return boxes, scores, valid
 
 
+@jax.named_scope("proposals")   # names its ops in profiles (eval.profile_summary)
 def propose(logits: jax.Array, deltas: jax.Array, anchors: jax.Array, image_hw: tuple[int, int],
             pre_nms_topk: int, post_nms_topk: int, nms_iou: float,
             box_weights: Sequence[float] = (10.0, 10.0, 5.0, 5.0)):
@@ -78,6 +79,7 @@ def propose(logits: jax.Array, deltas: jax.Array, anchors: jax.Array, image_hw: 
     return jax.vmap(fn)(logits, deltas)
 
 
+@jax.named_scope("rpn_loss")   # names its ops in profiles (eval.profile_summary)
 def rpn_losses(key: jax.Array, logits: jax.Array, deltas: jax.Array, anchors: jax.Array,
                gt_boxes: jax.Array, gt_valid: jax.Array, batch_per_image: int = 256,
                positive_fraction: float = 0.5, pos_iou: float = 0.7, neg_iou: float = 0.3,

@@ -25,6 +25,7 @@ def masked_iou(boxes: jax.Array, gt_boxes: jax.Array, gt_valid: jax.Array) -> ja
     return jnp.where(gt_valid[None, :], box_iou(boxes, gt_boxes), -1.0)
 
 
+@jax.named_scope("label_anchors")   # names its ops in profiles (eval.profile_summary)
 def label_anchors(anchors: jax.Array, gt_boxes: jax.Array, gt_valid: jax.Array,
                   pos_iou: float = 0.7, neg_iou: float = 0.3) -> tuple[jax.Array, jax.Array]:
     """RPN anchor labels (Faster R-CNN rules).
@@ -107,6 +108,7 @@ class RoiSample(NamedTuple):
     num_pos: jax.Array
 
 
+@jax.named_scope("sample_rois")   # names its ops in profiles (eval.profile_summary)
 def sample_rois(key: jax.Array, proposals: jax.Array, proposal_valid: jax.Array,
                 gt_boxes: jax.Array, gt_valid: jax.Array, num_samples: int = 100,
                 positive_fraction: float = 0.33, fg_iou: float = 0.5) -> RoiSample:
@@ -133,6 +135,7 @@ def box_targets(gt_boxes: jax.Array, matched: jax.Array, rois: jax.Array,
     return encode_boxes(gt_boxes[matched], rois, weights)
 
 
+@jax.named_scope("mask_targets")   # names its ops in profiles (eval.profile_summary)
 def mask_targets(gt_masks: jax.Array, matched: jax.Array, rois: jax.Array, size: int = 28,
                  sampling_ratio: int = 2) -> jax.Array:
     """Binary mask targets: RoIAlign of the matched full-size GT mask at each RoI.
@@ -149,6 +152,7 @@ def mask_targets(gt_masks: jax.Array, matched: jax.Array, rois: jax.Array, size:
     return (m >= 0.5).astype(jnp.float32)
 
 
+@jax.named_scope("grasp_targets")   # names its ops in profiles (eval.profile_summary)
 def grasp_targets(gt_grasps: jax.Array, gt_grasp_valid: jax.Array, matched: jax.Array,
                   rois: jax.Array) -> tuple[jax.Array, jax.Array]:
     """All GT grasps of each RoI's matched instance, encoded relative to the RoI.

@@ -1,0 +1,266 @@
+"""Where the device time goes: a JAX profiler trace, attributed through the compiled HLO.
+
+    python -m eval.profile_summary TRACE_DIR --hlo step.hlo.txt[.gz] [--steps N] [--top 30]
+
+``TRACE_DIR`` is what ``jax.profiler.trace(dir, create_perfetto_trace=True)`` wrote (the
+newest ``perfetto_trace.json.gz`` below it is read); ``--hlo`` is the compiled module's
+text (``jitted.lower(...).compile().as_text()``). Every timed op event whose name is an
+instruction of that module (XLA names its op events after the HLO instructions, on the
+GPU in the "XLA Ops" line and on the CPU in the client thread) is given
+
+* a *kind*, from the instructions it runs (a fusion is "scatter" if it holds a scatter,
+  else "conv", "matmul", "gather", "sort", "reduce" or "elementwise"; cuDNN / cuBLAS custom
+  calls are "conv" / "matmul"; copies and transposes are "copy");
+* a *component*: the first Flax module (or ``jax.named_scope``) of its ``op_name`` below
+  the method wrappers (``GSMRCNN.pyramid/backbone/layer1_0/...`` -> ``backbone``), else its
+  primitive (``gather``, ``scatter-add`` ...: code with no module or scope);
+* a *pass*: "backward" when its ``op_name`` is under a ``transpose(...)`` (JAX's VJP).
+
+and the time is summed per kind, per component, per pass and per op, divided by
+``--steps`` (the number of steps the trace covers). Used by ``eval.bench_gsmr --profile``
+and the MJX profile in ``eval/gpu/``; also a command of its own.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import gzip
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.+?)\s+([a-z][\w\-]*)\((.*)$")
+_COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s*(?:\(.*\))?\s*(?:->\s*.*)?\{\s*$")
+_CALLS = re.compile(r"(?:calls|to_apply|body|condition|branch_computations)=\{?%?([\w.\-, %]+)\}?")
+_META_OP = re.compile(r'op_name="([^"]*)"')
+_META_FILE = re.compile(r'source_file="([^"]*)"')
+_META_LINE = re.compile(r"source_line=(\d+)")
+_TARGET = re.compile(r'custom_call_target="([^"]*)"')
+
+KIND_ORDER = ("scatter", "conv", "matmul", "gather", "sort", "reduce", "while", "copy", "elementwise", "other")
+
+
+def _open_text(path: Path) -> str:
+    data = Path(path).read_bytes()
+    return gzip.decompress(data).decode() if data[:2] == b"\x1f\x8b" else data.decode()
+
+
+def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
+    """Instruction name -> ``{opcode, computation, calls, op_name, file, line, target}``."""
+    instrs: dict[str, dict[str, Any]] = {}
+    comp = None
+    for line in text.splitlines():
+        m = _INSTR.match(line)
+        if m is None:
+            c = _COMP.match(line)
+            if c is not None and "=" not in line.split("{")[0]:
+                comp = c.group(1)
+            continue
+        name, _, opcode, rest = m.groups()
+        calls = []
+        for cm in _CALLS.finditer(rest):
+            calls += [s.strip().lstrip("%") for s in cm.group(1).split(",") if s.strip()]
+        op = _META_OP.search(rest)
+        f = _META_FILE.search(rest)
+        ln = _META_LINE.search(rest)
+        tg = _TARGET.search(rest)
+        instrs[name] = {"opcode": opcode, "computation": comp, "calls": calls,
+                        "op_name": op.group(1) if op else "", "file": f.group(1) if f else "",
+                        "line": int(ln.group(1)) if ln else 0, "target": tg.group(1) if tg else ""}
+    return instrs
+
+
+def _by_computation(instrs: dict[str, dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    comps: dict[str, list[dict[str, Any]]] = collections.defaultdict(list)
+    for ins in instrs.values():
+        comps[ins["computation"]].append(ins)
+    return comps
+
+
+def _inner(ins: dict[str, Any], comps, depth: int = 0) -> list[dict[str, Any]]:
+    """The instruction and everything its called computations run (fusions nest)."""
+    out = [ins]
+    if depth > 6:
+        return out
+    for c in ins["calls"]:
+        for sub in comps.get(c, ()):
+            out += _inner(sub, comps, depth + 1)
+    return out
+
+
+def classify(ins: dict[str, Any], comps) -> str:
+    """One kind per top-level op (see the module docstring)."""
+    op = ins["opcode"]
+    if op == "custom-call":
+        t = ins["target"].lower()
+        if "conv" in t:
+            return "conv"
+        if "gemm" in t or "matmul" in t or "cublas" in t:
+            return "matmul"
+        if "sort" in t:
+            return "sort"
+        return "other"
+    if op == "while":
+        return "while"
+    if op in ("copy", "transpose", "copy-start", "copy-done", "bitcast", "reshape"):
+        return "copy"
+    ops = {i["opcode"] for i in _inner(ins, comps)}
+    targets = " ".join(i["target"].lower() for i in _inner(ins, comps))
+    for kind, names in (("scatter", ("scatter",)), ("conv", ("convolution",)), ("matmul", ("dot",)),
+                        ("gather", ("gather", "dynamic-slice")), ("sort", ("sort",)),
+                        ("reduce", ("reduce", "reduce-window", "select-and-scatter"))):
+        if ops & set(names):
+            return kind
+    if "conv" in targets:
+        return "conv"
+    if "gemm" in targets:
+        return "matmul"
+    return "elementwise" if op in ("fusion",) or ops else "other"
+
+
+def _source(ins: dict[str, Any], comps) -> str:
+    files = collections.Counter()
+    for i in _inner(ins, comps):
+        if i["file"]:
+            files[(_short(i["file"]), i["line"])] += 1
+    if not files:
+        return "?"
+    (f, ln), _ = files.most_common(1)[0]
+    return f"{f}:{ln}"
+
+
+def _short(path: str) -> str:
+    parts = path.replace("\\", "/").split("/")
+    for root in ("jaxtog", "train", "eval", "sim"):
+        if root in parts:
+            return "/".join(parts[parts.index(root):])
+    return "/".join(parts[-2:])
+
+
+def component(op_name: str) -> str:
+    """See the module docstring."""
+    segs = [s for s in op_name.split("/") if s and "(" not in s and not s.startswith("jit")]
+    mods = [s for s in segs[:-1] if "." not in s]
+    if mods:
+        return mods[0]
+    return segs[-1] if segs else "?"
+
+
+def _module_path(op_name: str) -> str:
+    """Flax module path of an op (``jit(step)/.../transpose(jvp(GSMRCNN))/fpn/p2/...`` ->
+    ``fpn/p2``), the wrappers and the primitive removed."""
+    segs = [s for s in op_name.split("/") if s and "(" not in s and not s.startswith("jit")]
+    return "/".join(segs[:-1][:3]) if len(segs) > 1 else (segs[0] if segs else "?")
+
+
+def read_trace(trace_dir: Path) -> list[dict[str, Any]]:
+    """The complete ('X') events of the newest perfetto trace below ``trace_dir``, each with
+    its process and thread names."""
+    files = sorted(Path(trace_dir).rglob("perfetto_trace.json.gz"), key=lambda p: p.stat().st_mtime)
+    if not files:
+        raise FileNotFoundError(f"{trace_dir}: no perfetto_trace.json.gz below it "
+                                "(jax.profiler.trace(..., create_perfetto_trace=True) writes one)")
+    data = json.loads(gzip.decompress(files[-1].read_bytes()))
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    procs, threads = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            procs[e["pid"]] = e["args"].get("name", "")
+        elif e.get("ph") == "M" and e.get("name") == "thread_name":
+            threads[(e["pid"], e["tid"])] = e["args"].get("name", "")
+    out = []
+    for e in events:
+        if e.get("ph") == "X" and e.get("dur") is not None:
+            out.append({"name": e["name"], "dur_us": float(e["dur"]), "ts": float(e.get("ts", 0.0)),
+                        "process": procs.get(e["pid"], ""), "thread": threads.get((e["pid"], e["tid"]), ""),
+                        "args": e.get("args", {})})
+    return out
+
+
+def op_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]) -> list[tuple[str, float]]:
+    """``(instruction, microseconds)`` of the op events of the module, from one line only
+    (GPU: the "XLA Ops" threads; else the thread that matches most time), so an op is
+    never counted twice (its kernels and its op event)."""
+    per_thread: dict[tuple[str, str], list[tuple[str, float]]] = collections.defaultdict(list)
+    for e in events:
+        name = e["name"]
+        hlo = e["args"].get("hlo_op") if isinstance(e["args"], dict) else None
+        key = hlo if hlo in instrs else (name if name in instrs else None)
+        if key is not None:
+            per_thread[(e["process"], e["thread"])].append((key, e["dur_us"]))
+    if not per_thread:
+        return []
+    xla_ops = [k for k in per_thread if "XLA Ops" in k[1]]
+    if xla_ops:
+        return [x for k in xla_ops for x in per_thread[k]]
+    best = max(per_thread, key=lambda k: sum(d for _, d in per_thread[k]))
+    return per_thread[best]
+
+
+def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> dict[str, Any]:
+    """Per-step device time by kind, source file, pass and op (microseconds -> ms)."""
+    instrs = parse_hlo(hlo_text)
+    comps = _by_computation(instrs)
+    evs = op_events(read_trace(trace_dir), instrs)
+    steps = max(int(steps), 1)
+    by_kind, by_file, by_pass, by_op = (collections.Counter() for _ in range(4))
+    meta: dict[str, tuple[str, str, str]] = {}
+    for name, dur in evs:
+        ins = instrs[name]
+        if name not in meta:
+            src = _source(ins, comps)
+            meta[name] = (classify(ins, comps), src, _module_path(ins["op_name"]))
+        kind, src, mod = meta[name]
+        ms = dur / 1000.0 / steps
+        by_kind[kind] += ms
+        by_file[component(ins["op_name"])] += ms
+        by_pass["backward" if "transpose(" in ins["op_name"] else "forward/other"] += ms
+        by_op[name] += ms
+    total = sum(by_kind.values())
+    ops = [{"op": n, "ms": round(t, 3), "share": t / total if total else 0.0, "kind": meta[n][0],
+            "source": meta[n][1], "module": meta[n][2]} for n, t in by_op.most_common(top)]
+    rnd = lambda c: {k: round(v, 3) for k, v in c.most_common()}
+    return {"device_ms_per_step": round(total, 3), "op_events": len(evs), "steps": steps,
+            "by_kind_ms": rnd(by_kind), "by_component_ms": rnd(by_file), "by_pass_ms": rnd(by_pass), "top_ops": ops}
+
+
+def format_summary(s: dict[str, Any], title: str = "profile") -> str:
+    """A plain-text table of :func:`summarize`'s result."""
+    tot = s["device_ms_per_step"] or 1e-9
+    lines = [f"== {title}: {s['device_ms_per_step']:.2f} ms of op time per step "
+             f"({s['op_events']} op events over {s['steps']} steps)"]
+    for key, label in (("by_kind_ms", "kind"), ("by_pass_ms", "pass"), ("by_component_ms", "component")):
+        lines.append(f"-- by {label}")
+        for k, v in list(s[key].items())[:14]:
+            lines.append(f"   {k:<42s} {v:9.2f} ms  {100 * v / tot:5.1f} %")
+    lines.append("-- top ops")
+    for o in s["top_ops"]:
+        lines.append(f"   {o['ms']:8.2f} ms {100 * o['share']:5.1f} %  {o['kind']:<11s} "
+                     f"{o['module'][:48]:<48s} {o['op'][:40]}")
+    return "\n".join(lines)
+
+
+def main(argv: Iterable[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.profile_summary", description=__doc__.split("\n\n")[0])
+    ap.add_argument("trace_dir")
+    ap.add_argument("--hlo", required=True, help="compiled HLO text of the profiled module (.txt or .txt.gz)")
+    ap.add_argument("--steps", type=int, default=1, help="steps the trace covers (times are divided by it)")
+    ap.add_argument("--top", type=int, default=30)
+    ap.add_argument("--json", help="also write the summary here")
+    args = ap.parse_args(list(argv) if argv is not None else None)
+    try:
+        hlo = _open_text(Path(args.hlo))
+        s = summarize(Path(args.trace_dir), hlo, args.steps, args.top)
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_summary(s, Path(args.trace_dir).name))
+    if args.json:
+        Path(args.json).write_text(json.dumps(s, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
