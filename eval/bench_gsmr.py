@@ -115,6 +115,7 @@ def torch_baseline_subprocess(args, height: int, width: int, dtype: str) -> dict
 def bench_train(config: dict, batch_size: int, steps: int, warmup: int,
                 profile_dir: str | None = None, profile_steps: int = 3) -> tuple[dict[str, Any], Any]:
     import jax
+    from eval import profile_summary
     from jaxtog.models.gsmr import dummy_batch
     from train import gsmr, loop
 
@@ -147,40 +148,16 @@ def bench_train(config: dict, batch_size: int, steps: int, warmup: int,
            "finite": bool(m["finite"] > 0), "params_m": n_params / 1e6, "devices": mesh.size,
            "dtype": mcfg.dtype}
     if profile_dir:
-        (state, _), res["profile"] = profile_calls(step, (state, batch), profile_dir, "train_step",
+        (state, _), res["profile"] = profile_summary.profile_calls(step, (state, batch), profile_dir, "train_step",
                                                    profile_steps, carry=0)
     return res, state
 
 
-def profile_calls(jitted, args: tuple, out_dir: str, name: str, n: int, carry: int | None = None):
-    """Trace ``n`` calls of the (already compiled) ``jitted(*args)`` into ``out_dir/name``,
-    write its compiled HLO beside the trace, and return ``(args, summary)``:
-    :func:`eval.profile_summary.summarize` of the trace (its table goes to stderr).
-    ``carry``: the index of a donated argument that each call's first output replaces
-    (the train state)."""
-    import gzip
-    import jax
-    from eval import profile_summary
-
-    d = Path(out_dir) / name
-    d.mkdir(parents=True, exist_ok=True)
-    # The HLO first (a compile-cache hit), before donation consumes the arguments.
-    hlo = jitted.lower(*args).compile().as_text()
-    (d / "module.hlo.txt.gz").write_bytes(gzip.compress(hlo.encode()))
-    args = list(args)
-    with jax.profiler.trace(str(d), create_perfetto_trace=True):
-        for _ in range(n):
-            out = jitted(*args)
-            if carry is not None:
-                args[carry] = out[0]
-        jax.block_until_ready(out)
-    summary = profile_summary.summarize(d, hlo, n)
-    print(profile_summary.format_summary(summary, name), file=sys.stderr)
-    return tuple(args), summary
 
 
 def bench_detect(config: dict, state, iters: int, profile_dir: str | None = None) -> dict[str, Any]:
     import jax
+    from eval import profile_summary
     from jaxtog.models.gsmr import GSMRCNN, dummy_batch
     from train import gsmr
 
@@ -201,7 +178,7 @@ def bench_detect(config: dict, state, iters: int, profile_dir: str | None = None
     res = {"latency_ms_median": 1000 * float(np.median(times)), "latency_ms_mean": 1000 * float(np.mean(times)),
            "compile_s": t_compile, "iters": iters}
     if profile_dir:
-        _, res["profile"] = profile_calls(detect, (variables, scene, target), profile_dir, "detect_b1", 10)
+        _, res["profile"] = profile_summary.profile_calls(detect, (variables, scene, target), profile_dir, "detect_b1", 10)
     return res
 
 

@@ -242,6 +242,31 @@ def format_summary(s: dict[str, Any], title: str = "profile") -> str:
     return "\n".join(lines)
 
 
+def profile_calls(jitted, args: tuple, out_dir: str, name: str, n: int, carry: int | None = None):
+    """Trace ``n`` calls of the (already compiled) ``jitted(*args)`` into ``out_dir/name``,
+    write its compiled HLO beside the trace, and return ``(args, summary)``:
+    :func:`summarize` of the trace (its table goes to stderr).
+    ``carry``: the index of a donated argument that each call's first output replaces
+    (the train state)."""
+    import jax
+
+    d = Path(out_dir) / name
+    d.mkdir(parents=True, exist_ok=True)
+    # The HLO first (a compile-cache hit), before donation consumes the arguments.
+    hlo = jitted.lower(*args).compile().as_text()
+    (d / "module.hlo.txt.gz").write_bytes(gzip.compress(hlo.encode()))
+    args = list(args)
+    with jax.profiler.trace(str(d), create_perfetto_trace=True):
+        for _ in range(n):
+            out = jitted(*args)
+            if carry is not None:
+                args[carry] = out[0]
+        jax.block_until_ready(out)
+    summary = summarize(d, hlo, n)
+    print(format_summary(summary, name), file=sys.stderr)
+    return tuple(args), summary
+
+
 def main(argv: Iterable[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.profile_summary", description=__doc__.split("\n\n")[0])
     ap.add_argument("trace_dir")
