@@ -27,7 +27,6 @@ network.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -39,6 +38,7 @@ from jaxtog.data.pipeline import fit_to_size
 from jaxtog.data.schema import Sample
 from jaxtog.data.targets import MEAN_PIXEL, square_resize
 from jaxtog.geometry import clip_boxes
+from jaxtog.workdir import read_config as read_workdir_config, restore_variables
 
 MASK_THRESHOLD = 0.5
 
@@ -175,15 +175,8 @@ def map_detections(det: Mapping[str, jax.Array], scale: jax.Array, height: int, 
 
 
 # ----------------------------------------------------------------------- checkpoints
-def read_workdir_config(workdir: str | Path) -> dict[str, Any]:
-    """``workdir/config.json`` (written by :func:`train.loop.train`) as a dict."""
-    path = Path(workdir) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing (is {workdir} a training workdir?)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+# Workdirs are read by jaxtog.workdir (the same module train.loop writes them with):
+# read_workdir_config and restore_variables are its read_config and restore_variables.
 
 
 def model_config_from(config: Mapping[str, Any], where: str = "config") -> Any:
@@ -206,49 +199,6 @@ def model_config_from(config: Mapping[str, Any], where: str = "config") -> Any:
         return GSMRConfig(**kw)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: model section: {e}") from None
-
-
-def _single_device_target(step_dir: Path) -> Any:
-    """Abstract restore target placing every saved array on this process's first device,
-    whatever mesh it was saved from (8 GPUs -> 1 GPU or CPU); None (orbax's saved
-    shardings) when the metadata cannot be read."""
-    import orbax.checkpoint as ocp
-    try:
-        meta = ocp.StandardCheckpointer().metadata(step_dir / "default").item_metadata
-        meta = getattr(meta, "tree", meta)
-    except Exception:  # noqa: BLE001 -- an older layout: let orbax use what it saved
-        return None
-    sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    as_struct = lambda m: (jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=sharding)
-                           if getattr(m, "shape", None) is not None and getattr(m, "dtype", None) is not None else m)
-    return jax.tree.map(as_struct, meta)
-
-
-def restore_variables(workdir: str | Path, step: int | None = None) -> tuple[dict[str, Any], int]:
-    """``(variables, step)`` from the orbax checkpoints of a training workdir.
-
-    Layout of :mod:`train.loop`: ``workdir/checkpoints/<step>/`` holding
-    ``{step, params, opt_state, extra}``; variables = ``{"params": ..., **extra}``.
-    ``step`` None takes the latest."""
-    import orbax.checkpoint as ocp
-    root = Path(workdir).absolute() / "checkpoints"
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: no checkpoints (train first, or check --workdir)")
-    mngr = ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(read_only=True, create=False))
-    try:
-        steps = mngr.all_steps()
-        if not steps:
-            raise FileNotFoundError(f"{root}: no finished checkpoint")
-        step = mngr.latest_step() if step is None else int(step)
-        if step not in steps:
-            raise FileNotFoundError(f"{root}: no checkpoint for step {step}; have {sorted(steps)}")
-        tree = mngr.restore(step, args=ocp.args.StandardRestore(_single_device_target(root / str(step))))
-    finally:
-        mngr.close()
-    if "params" not in tree:
-        raise ValueError(f"{root / str(step)}: checkpoint has no 'params' (keys {sorted(tree)})")
-    variables = {"params": tree["params"], **dict(tree.get("extra") or {})}
-    return jax.tree.map(jnp.asarray, variables), int(step)
 
 
 # ----------------------------------------------------------------------- predictor
@@ -275,8 +225,10 @@ class GSMRPredictor:
     Args:
       config: a :class:`~jaxtog.models.gsmr.GSMRConfig` (``image_size``, ``target_size``).
       variables: the model's variables (``{"params": ..., [frozen stats]}``).
-      model: a flax module with a ``detect(scene, target)`` method per GSMR_CONTRACT
-        (default ``GSMRCNN(config)``).
+      model: a flax module with a ``detect(scene [B, H, W, 3], target [B, T, T, 3])``
+        method returning ``boxes``, ``scores``, ``masks`` (box-frame probabilities),
+        ``grasps`` and ``num_valid`` in model pixels, as
+        :meth:`jaxtog.models.gsmr.GSMRCNN.detect` (the default, ``GSMRCNN(config)``).
       score_threshold: overrides ``config.detection_score_threshold``.
       target_background: fill of the target's padding, "mean" (training default) or "zero".
     """

@@ -17,7 +17,11 @@ multi-process job). A step whose loss or gradient norm is not finite leaves the 
 untouched; the host sees it (one step later, so the device never waits) and stops
 without saving. Checkpoints (orbax) hold ``step, params, opt_state, extra``; since data
 and step randomness depend only on ``(seed, step)``, a rerun in the same workdir resumes
-exactly where the last checkpoint left off.
+exactly where the last checkpoint left off. The workdir itself (``config.json``,
+``checkpoints/``, ``metrics.jsonl``) is :mod:`jaxtog.workdir`'s: on resume the latest
+*readable* checkpoint is restored (an unreadable newer one is reported and set aside)
+and ``metrics.jsonl`` loses the rows logged after it, so each step is logged once.
+Bad ``train`` settings are a ValueError naming the key (:func:`check_train_config`).
 
 Config sections read here (plain dicts): ``train`` (steps, batch_size, seed, log_every,
 checkpoint_every, keep_checkpoints, workers, prefetch, max_train_seconds) and ``optim``
@@ -25,7 +29,6 @@ checkpoint_every, keep_checkpoints, workers, prefetch, max_train_seconds) and ``
 """
 from __future__ import annotations
 
-import ast
 import dataclasses
 import json
 import os
@@ -41,29 +44,11 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from jaxtog import workdir as workdirs
+from jaxtog.configs import apply_override  # noqa: F401 -- re-exported (train.loop.apply_override)
 from jaxtog.data.pipeline import Prefetcher, merge_skips
+from jaxtog.workdir import read_metrics  # noqa: F401 -- re-exported (train.loop.read_metrics)
 
-
-def apply_override(config: dict[str, Any], item: str, open_sections: Sequence[str] = ()) -> None:
-    """Set ``"section.key=value"`` in a nested config dict (value a Python literal, else a
-    string). Unknown keys raise ValueError naming the known ones, except below a section in
-    ``open_sections`` (whose keys a dataclass checks later)."""
-    if "=" not in item:
-        raise ValueError(f"--set expects section.key=value, got {item!r}")
-    key, raw = item.split("=", 1)
-    try:
-        value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        value = raw
-    parts = key.strip().split(".")
-    node = config
-    for p in parts[:-1]:
-        if not isinstance(node.get(p), dict):
-            raise ValueError(f"--set {item!r}: {p!r} is not a config section (have {sorted(node)})")
-        node = node[p]
-    if parts[-1] not in node and parts[0] not in open_sections:
-        raise ValueError(f"--set {item!r}: unknown key {parts[-1]!r}; known: {sorted(node)}")
-    node[parts[-1]] = value
 
 DATA_AXIS = "data"
 LossFn = Callable[[Any, Any, Mapping[str, jax.Array], jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
@@ -118,6 +103,11 @@ def make_optimizer(optim: Mapping[str, Any], total_steps: int
     name = optim.get("name", "sgd")
     if name not in ("sgd", "adam", "adamw"):
         raise ValueError(f"optim.name must be 'sgd', 'adam' or 'adamw', got {name!r}")
+    for key in ("lr", "momentum", "weight_decay", "clip_norm", "warmup_steps", "decay_at", "decay_factor",
+                "b1", "b2", "eps"):
+        v = optim.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.number))):
+            raise ValueError(f"optim.{key} must be a number, got {v!r}")
     sched = lr_schedule(float(optim.get("lr", 0.02)), total_steps, int(optim.get("warmup_steps", 0)),
                         float(optim.get("decay_at", 0.8)), float(optim.get("decay_factor", 0.1)))
     wd = float(optim.get("weight_decay") or 0.0)
@@ -216,10 +206,12 @@ def _global_norm(tree: Any) -> jax.Array:
 
 
 # --------------------------------------------------------------------------- checkpoints
+# The workdir layout, orbax calls and the fallback over unreadable steps live in
+# jaxtog.workdir (the predictor reads the same checkpoints); these adapt it to TrainState.
 def checkpoint_manager(workdir: str | Path, keep: int = 3, read_only: bool = False):
-    import orbax.checkpoint as ocp
-    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only, read_only=read_only)
-    return ocp.CheckpointManager(Path(workdir).absolute() / "checkpoints", options=opts)
+    """The orbax manager of ``workdir/checkpoints`` (:func:`jaxtog.workdir.checkpoint_manager`);
+    ``read_only`` opens an existing folder and deletes nothing."""
+    return workdirs.checkpoint_manager(workdir, keep=None if read_only else keep, create=not read_only)
 
 
 def _as_tree(state: TrainState) -> dict[str, Any]:
@@ -227,33 +219,26 @@ def _as_tree(state: TrainState) -> dict[str, Any]:
 
 
 def save_checkpoint(mngr, state: TrainState) -> int:
-    import orbax.checkpoint as ocp
-    step = int(jax.device_get(state.step))
-    mngr.save(step, args=ocp.args.StandardSave(_as_tree(state)), force=True)
-    return step
+    return workdirs.save_checkpoint(mngr, int(jax.device_get(state.step)), _as_tree(state))
 
 
-def restore_checkpoint(mngr, like: TrainState, step: int | None = None) -> TrainState:
-    """Restore into the structure, dtypes and shardings of ``like``."""
-    import orbax.checkpoint as ocp
-    step = mngr.latest_step() if step is None else step
-    abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding), _as_tree(like))
-    tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+def _abstract(like: TrainState) -> dict[str, Any]:
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding), _as_tree(like))
+
+
+def restore_checkpoint(mngr, like: TrainState, step: int | None = None, set_aside: bool = False) -> TrainState:
+    """Restore into the structure, dtypes and shardings of ``like``: checkpoint ``step``,
+    or the latest readable one (an unreadable newer step is reported, and with
+    ``set_aside`` moved out of the way; see :func:`jaxtog.workdir.restore_checkpoint`)."""
+    workdir = Path(str(mngr.directory)).parent
+    tree, _ = workdirs.restore_checkpoint(workdir, _abstract(like), step, mngr=mngr, set_aside=set_aside)
     return TrainState(**tree)
 
 
 def restore_latest_raw(workdir: str | Path) -> dict[str, Any]:
-    """The latest checkpoint of ``workdir`` as saved (``step``, ``params``, ``opt_state``,
-    ``extra``), restored without a target tree; FileNotFoundError names the folder."""
-    import orbax.checkpoint as ocp
-    mngr = checkpoint_manager(workdir, read_only=True)
-    step = mngr.latest_step()
-    if step is None:
-        mngr.close()
-        raise FileNotFoundError(f"{workdir}: no checkpoint under {Path(workdir) / 'checkpoints'}")
-    raw = mngr.restore(step, args=ocp.args.StandardRestore())
-    mngr.close()
-    return raw
+    """The latest readable checkpoint of ``workdir`` as saved (``step``, ``params``,
+    ``opt_state``, ``extra``) on this process's first device; FileNotFoundError names the folder."""
+    return workdirs.restore_checkpoint(workdir)[0]
 
 
 def load_params_from(workdir: str | Path, like: TrainState, mesh: Mesh) -> TrainState:
@@ -284,7 +269,7 @@ class MetricsWriter:
 
     def __init__(self, workdir: Path, enabled: bool = True):
         self.enabled = enabled
-        self.path = workdir / "metrics.jsonl"
+        self.path = workdirs.metrics_path(workdir)
         self._tb = None
         if enabled:
             try:
@@ -307,11 +292,6 @@ class MetricsWriter:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
-
-
-def read_metrics(workdir: str | Path) -> list[dict]:
-    path = Path(workdir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
 # --------------------------------------------------------------------------- the loop
@@ -353,11 +333,12 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
     """
     maybe_initialize_distributed()
     workdir = Path(workdir)
+    check_train_config(config)
     tc = dict(config["train"])
     total = int(tc["steps"])
     seed = int(tc.get("seed", 0))
-    log_every = max(int(tc.get("log_every", 50)), 1)
-    ckpt_every = max(int(tc.get("checkpoint_every", 1000)), 1)
+    log_every = int(tc.get("log_every", 50))
+    ckpt_every = int(tc.get("checkpoint_every", 1000))
     max_seconds = tc.get("max_train_seconds")
     lead = jax.process_index() == 0
     if lead:
@@ -371,12 +352,23 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
     state = create_state(init_fn, tx, jax.random.key(seed + 1), mesh)
     mngr = checkpoint_manager(workdir, keep=int(tc.get("keep_checkpoints", 3)))
     if mngr.latest_step() is not None:
-        state = restore_checkpoint(mngr, state)
+        state = restore_checkpoint(mngr, state, set_aside=lead)
+        start = int(jax.device_get(state.step))
         if lead:
-            print(f"resuming from {workdir} at step {int(jax.device_get(state.step))}")
+            dropped = workdirs.truncate_metrics(workdir, start)
+            print(f"resuming from {workdir} at step {start}"
+                  + (f" ({dropped} metrics.jsonl rows after it dropped; they are logged again)" if dropped else ""))
     elif init_from:
         state = load_params_from(init_from, state, mesh)
     start = int(jax.device_get(state.step))
+    if start >= total:
+        if lead:
+            print(f"{workdir} is at step {start}, train.steps is {total}: nothing to train")
+        mngr.close()
+        logged = [r for r in read_metrics(workdir) if r["step"] <= start]
+        last = {k: v for k, v in logged[-1].items() if isinstance(v, (int, float))} if logged else {}
+        return TrainResult(state=state, step=start, status="done", last_metrics=last, skipped={},
+                           images_per_s=0.0)
     step_fn = make_train_step(loss_fn, tx, schedule, mesh, seed)
     source = make_batches(jax.process_index(), jax.process_count())
     writer = MetricsWriter(workdir, enabled=lead)
@@ -400,9 +392,9 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
         return m
 
     try:
-        with Prefetcher(source, start=start, workers=int(tc.get("workers", 0)) if start < total else 0,
+        with Prefetcher(source, start=start, workers=int(tc.get("workers", 0)),
                         mode=tc.get("prefetch", "process")) as batches:
-            it = iter(batches if start < total else ())
+            it = iter(batches)
             while True:
                 t_wait = time.perf_counter()
                 got = next(it, None)
@@ -469,25 +461,39 @@ def _accumulate(window: dict[str, list[float]], m: Mapping[str, float]) -> None:
 
 
 def _write_config(workdir: Path, config: Mapping[str, Any]) -> None:
-    """Save the config; on resume, say which settings differ from the saved ones."""
-    path = workdir / "config.json"
-    text = json.dumps(config, indent=2, sort_keys=True, default=str)
-    if path.exists():
-        old = json.loads(path.read_text())
-        new = json.loads(text)
-        diffs = [k for k in _flat(new) if _flat(old).get(k) != _flat(new)[k]]
+    """Save the config; on resume, say which settings differ from the saved ones (a
+    broken saved config is an error naming it: the run would not know what it resumes)."""
+    if workdirs.config_path(workdir).exists():
+        diffs = workdirs.config_differences(workdirs.read_config(workdir), config)
         if diffs:
-            print(f"warning: {path} differs from this run's config in {diffs[:10]}; "
+            print(f"warning: {workdirs.config_path(workdir)} differs from this run's config in {diffs[:10]}; "
                   "resuming with the new values", file=sys.stderr)
         return
-    path.write_text(text)
+    workdirs.write_config(workdir, config)
 
 
-def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, Mapping):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
+# --------------------------------------------------------------------------- config checks
+def _whole(tc: Mapping[str, Any], key: str, default: Any, low: int) -> None:
+    v = tc.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+        raise ValueError(f"train.{key} must be an integer >= {low}, got {v!r}")
+
+
+def check_train_config(config: Mapping[str, Any]) -> None:
+    """ValueError naming the first bad ``train`` setting: ``steps``, ``batch_size``,
+    ``log_every``, ``checkpoint_every``, ``keep_checkpoints`` integers >= 1, ``workers``
+    >= 0, ``max_train_seconds`` None or a positive number. Called by :func:`train`;
+    trainers call it before reading their data, so a bad flag fails at once."""
+    tc = config.get("train")
+    if not isinstance(tc, Mapping):
+        raise ValueError("config needs a 'train' section")
+    for key in ("steps", "batch_size"):
+        if key not in tc:
+            raise ValueError(f"config train.{key} is missing")
+        _whole(tc, key, None, 1)
+    for key, default in (("log_every", 50), ("checkpoint_every", 1000), ("keep_checkpoints", 3)):
+        _whole(tc, key, default, 1)
+    _whole(tc, "workers", 0, 0)
+    ms = tc.get("max_train_seconds")
+    if ms is not None and (isinstance(ms, bool) or not isinstance(ms, (int, float)) or not ms > 0):
+        raise ValueError(f"train.max_train_seconds must be None or a positive number, got {ms!r}")
