@@ -39,6 +39,7 @@ _META_FILE = re.compile(r'source_file="([^"]*)"')
 _META_LINE = re.compile(r"source_line=(\d+)")
 _TARGET = re.compile(r'custom_call_target="([^"]*)"')
 
+CONTROL_OPS = ("while", "conditional", "call", "async-start", "async-done")
 KIND_ORDER = ("scatter", "conv", "matmul", "gather", "sort", "reduce", "while", "copy", "elementwise", "other")
 
 
@@ -207,8 +208,13 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
     steps = max(int(steps), 1)
     by_kind, by_file, by_pass, by_op = (collections.Counter() for _ in range(4))
     meta: dict[str, tuple[str, str, str]] = {}
+    nested = collections.Counter()
     for name, dur in evs:
         ins = instrs[name]
+        if ins["opcode"] in CONTROL_OPS:
+            # A loop's or call's event spans the op events of its body, which are counted.
+            nested[name] += dur / 1000.0 / steps
+            continue
         if name not in meta:
             src = _source(ins, comps)
             meta[name] = (classify(ins, comps), src, _module_path(ins["op_name"]))
@@ -223,7 +229,7 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
             "source": meta[n][1], "module": meta[n][2]} for n, t in by_op.most_common(top)]
     rnd = lambda c: {k: round(v, 3) for k, v in c.most_common()}
     return {"device_ms_per_step": round(total, 3), "op_events": len(evs), "steps": steps,
-            "by_kind_ms": rnd(by_kind), "by_component_ms": rnd(by_file), "by_pass_ms": rnd(by_pass), "top_ops": ops}
+            "by_kind_ms": rnd(by_kind), "by_component_ms": rnd(by_file), "loops_ms": rnd(nested), "by_pass_ms": rnd(by_pass), "top_ops": ops}
 
 
 def format_summary(s: dict[str, Any], title: str = "profile") -> str:
