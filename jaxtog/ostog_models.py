@@ -1,0 +1,200 @@
+"""OS-TOG's three trained sub-models as jitted predictors in the input image's pixels.
+
+The pipeline (:class:`jaxtog.ostog.OSTOG`) takes plain callables; these build them from
+training workdirs (``config.json`` + orbax checkpoints, read by :mod:`jaxtog.workdir`):
+
+* :class:`SegmenterPredictor` -- the class-agnostic Mask R-CNN
+  (:class:`jaxtog.models.mask_rcnn.MaskRCNN`): ``image [H, W, 3] uint8`` ->
+  ``boxes [D, 4]``, ``scores [D]``, ``masks [D, H, W] bool``, ``num_valid``;
+* :class:`GraspDetectorPredictor` -- the oriented grasp detector
+  (:class:`jaxtog.models.grasp_rcnn.GraspRCNN`): ``image`` -> ``boxes [D, 4]``,
+  ``scores [D]``, ``classes [D]`` (1..12 angle bins, 0 padding), ``grasps [D, 5]``,
+  ``num_valid``;
+* :class:`MatcherEmbedder` -- the N-net matcher (:class:`jaxtog.models.embedder.Embedder`):
+  ``segments [N, S, S, 3] uint8`` -> ``[N, E]`` unit embeddings, with
+  :meth:`MatcherEmbedder.embed_references` for the reference stream (a frozen copy of the
+  initial parameters when the run trained with ``loss.reference_stream = "frozen"``).
+
+Input and output mapping are the GSMR predictor's own (:mod:`jaxtog.predict`): the image
+is letterboxed to the model's ``image_size`` (:func:`~jaxtog.predict.letterbox`),
+detections come back divided by the scale, and masks are pasted into their boxes at
+input resolution by :func:`~jaxtog.predict.map_detections`. The model call compiles once
+(fixed model size); the mapping once per input size.
+
+A workdir's ``config.json`` needs a ``model`` section of the model config's fields
+(:class:`~jaxtog.models.mask_rcnn.MaskRCNNConfig`,
+:class:`~jaxtog.models.grasp_rcnn.GraspRCNNConfig`; the matcher's ``trunk``,
+``embed_dim``, ``norm``, ``dtype``) -- what ``train.loop`` writes.
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtog.predict import boxes_to_input, grasps_to_input, letterbox, map_detections
+from jaxtog.workdir import read_config, restore_variables
+
+REFERENCE_STREAM = "reference"       # train.matcher's extra collection of the frozen stream
+
+
+def config_from_section(cls: type, config: Mapping[str, Any], where: str) -> Any:
+    """``cls(**config["model"])`` with JSON lists as tuples; a missing section or an
+    unknown field is a ValueError naming ``where`` and the known fields."""
+    section = config.get("model")
+    if not isinstance(section, Mapping):
+        raise ValueError(f"{where}: needs a 'model' section of {cls.__name__} fields")
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(section) - fields)
+    if unknown:
+        raise ValueError(f"{where}: unknown model settings {unknown}; {cls.__name__} has {sorted(fields)}")
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items()}
+    try:
+        return cls(**kw)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: model section: {e}") from None
+
+
+def _check_image(image: Any) -> np.ndarray:
+    arr = np.asarray(image)
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8 or min(arr.shape[:2]) < 1:
+        raise ValueError(f"image must be [H, W, 3] uint8 RGB, got {arr.shape} {arr.dtype}")
+    return arr
+
+
+class _Detector:
+    """Letterbox -> jitted ``detect`` -> jitted mapping back; subclasses map the outputs."""
+
+    def __init__(self, model: Any, variables: Mapping[str, Any]):
+        self.model, self.config = model, model.config
+        self.variables = jax.device_put(variables, jax.local_devices()[0])
+        self.image_size = tuple(int(v) for v in self.config.image_size)
+        self._detect = jax.jit(lambda v, x: model.apply(v, x, method=type(model).detect))
+        self.workdir: Path | None = None
+        self.step: int | None = None
+
+    @classmethod
+    def _build(cls, model_cls: type, config_cls: type, workdir: str | Path, step: int | None):
+        config = config_from_section(config_cls, read_config(workdir), str(Path(workdir) / "config.json"))
+        variables, step = restore_variables(workdir, step)
+        pred = cls(model_cls(config), variables)
+        pred.workdir, pred.step = Path(workdir), step
+        return pred
+
+    def __call__(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        image = _check_image(image)
+        h, w = image.shape[:2]
+        fitted, scale = letterbox(image, self.image_size)
+        det = self._detect(self.variables, fitted[None])
+        out = self._map(det, jnp.asarray([scale], jnp.float32), height=int(h), width=int(w))
+        out = {k: np.asarray(v)[0] for k, v in jax.device_get(out).items()}
+        out["num_valid"] = int(out["num_valid"])
+        return out
+
+
+@partial(jax.jit, static_argnames=("height", "width"))
+def _map_segments(det, scale, height: int, width: int):
+    # map_detections maps GSMR-CNN's outputs, grasps included; the segmenter has none.
+    b, d = det["scores"].shape
+    out = map_detections({**det, "grasps": jnp.zeros((b, d, 5), jnp.float32)}, scale, height, width)
+    return {k: out[k] for k in ("boxes", "scores", "masks", "num_valid")}
+
+
+@partial(jax.jit, static_argnames=("height", "width"))
+def _map_grasps(det, scale, height: int, width: int):
+    d = det["scores"].shape[1]
+    valid = jnp.arange(d)[None, :] < det["num_valid"][:, None]
+    vf = valid.astype(jnp.float32)
+    return {"boxes": boxes_to_input(det["boxes"].astype(jnp.float32), scale, height, width) * vf[..., None],
+            "scores": det["scores"].astype(jnp.float32) * vf,
+            "classes": jnp.where(valid, det["classes"], 0).astype(jnp.int32),
+            "grasps": grasps_to_input(det["grasps"].astype(jnp.float32), scale) * vf[..., None],
+            "num_valid": det["num_valid"].astype(jnp.int32)}
+
+
+class SegmenterPredictor(_Detector):
+    """Class-agnostic instance masks of one image, in its own pixels.
+
+    ``__call__(image [H, W, 3] uint8)`` -> numpy ``boxes [D, 4]``, ``scores [D]``,
+    ``masks [D, H, W] bool`` (box-frame probabilities pasted and thresholded at 0.5),
+    ``num_valid`` int; sorted by score, slots past ``num_valid`` zero.
+    """
+
+    _map = staticmethod(_map_segments)
+
+    @classmethod
+    def from_workdir(cls, workdir: str | Path, step: int | None = None) -> "SegmenterPredictor":
+        from jaxtog.models.mask_rcnn import MaskRCNN, MaskRCNNConfig
+        return cls._build(MaskRCNN, MaskRCNNConfig, workdir, step)
+
+
+class GraspDetectorPredictor(_Detector):
+    """Oriented grasp candidates of one image, in its own pixels.
+
+    ``__call__(image)`` -> numpy ``boxes [D, 4]``, ``scores [D]``, ``classes [D] int32``
+    (angle bins 1..12, 0 padding), ``grasps [D, 5]`` (x, y, w, h, theta), ``num_valid``.
+    """
+
+    _map = staticmethod(_map_grasps)
+
+    @classmethod
+    def from_workdir(cls, workdir: str | Path, step: int | None = None) -> "GraspDetectorPredictor":
+        from jaxtog.models.grasp_rcnn import GraspRCNN, GraspRCNNConfig
+        return cls._build(GraspRCNN, GraspRCNNConfig, workdir, step)
+
+
+class MatcherEmbedder:
+    """The matcher's embeddings of magnified segments: ``[N, S, S, 3] uint8 -> [N, E]``.
+
+    ``segment_size`` is the side S the matcher trained on (``data.segment_size`` of the
+    run's config). One jitted call per batch size (the pipeline pads to a fixed count).
+    """
+
+    def __init__(self, model: Any, variables: Mapping[str, Any], segment_size: int,
+                 reference_variables: Mapping[str, Any] | None = None):
+        dev = jax.local_devices()[0]
+        self.model, self.segment_size = model, int(segment_size)
+        self.variables = jax.device_put(dict(variables), dev)
+        self.reference_variables = (self.variables if reference_variables is None
+                                    else jax.device_put(dict(reference_variables), dev))
+        self._apply = jax.jit(lambda v, x: model.apply(v, x))
+        self.workdir: Path | None = None
+        self.step: int | None = None
+
+    @classmethod
+    def from_workdir(cls, workdir: str | Path, step: int | None = None) -> "MatcherEmbedder":
+        from jaxtog.models.embedder import Embedder
+        where = str(Path(workdir) / "config.json")
+        config = read_config(workdir)
+        mc = config.get("model")
+        if not isinstance(mc, Mapping) or "trunk" not in mc:
+            raise ValueError(f"{where}: needs a 'model' section with 'trunk' (a train.matcher run)")
+        dtypes = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+        if mc.get("dtype", "float32") not in dtypes:
+            raise ValueError(f"{where}: model.dtype must be one of {sorted(dtypes)}, got {mc.get('dtype')!r}")
+        model = Embedder(trunk=mc["trunk"], embed_dim=mc.get("embed_dim"), norm=mc.get("norm", "group"),
+                         dtype=dtypes[mc.get("dtype", "float32")])
+        size = (config.get("data") or {}).get("segment_size")
+        if not isinstance(size, int) or size < 8:
+            raise ValueError(f"{where}: needs data.segment_size (the matcher's segment side), got {size!r}")
+        raw, step = restore_variables(workdir, step)
+        variables = {k: v for k, v in raw.items() if k != REFERENCE_STREAM}
+        frozen = (config.get("loss") or {}).get("reference_stream") == "frozen" and REFERENCE_STREAM in raw
+        ref = {**variables, "params": raw[REFERENCE_STREAM]} if frozen else None
+        out = cls(model, variables, size, ref)
+        out.workdir, out.step = Path(workdir), step
+        return out
+
+    def __call__(self, segments: np.ndarray) -> np.ndarray:
+        return np.asarray(self._apply(self.variables, jnp.asarray(segments)))
+
+    def embed_references(self, segments: np.ndarray) -> np.ndarray:
+        return np.asarray(self._apply(self.reference_variables, jnp.asarray(segments)))
+
+
+__all__ = ["SegmenterPredictor", "GraspDetectorPredictor", "MatcherEmbedder", "config_from_section"]

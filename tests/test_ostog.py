@@ -1,0 +1,320 @@
+"""OS-TOG's reasoning with fake sub-models, on a hand-written database of odd-sized images.
+
+The scene holds exact copies of the reference objects (one turned 90 degrees), so the
+right answers are known: the matched segment, the kept rotation and the task region
+(the reference's part, turned and moved into the scene).
+"""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxtog.models import affcorrs as ac
+from jaxtog.ostog import OSTOG, ROTATIONS, into_segment
+from jaxtog.data.segments import magnified_segment
+
+BLUE, RED, GREEN, DARK = (40, 60, 220), (220, 40, 40), (40, 200, 60), (20, 90, 30)
+H, W = 170, 210
+
+
+def _hammer_reference():
+    """97 x 133 photo: blue handle (grasp), red head (pound) on a light background."""
+    img = np.full((97, 133, 3), 230, np.uint8)
+    handle = np.zeros((97, 133), bool)
+    handle[44:55, 10:100] = True
+    head = np.zeros((97, 133), bool)
+    head[20:79, 100:126] = True
+    img[handle], img[head] = BLUE, RED
+    return img, handle | head, {"grasp": handle, "pound": head}
+
+
+def _cup_reference():
+    """61 x 75 photo: a green disc whose dark centre is the 'contain' part."""
+    img = np.full((61, 75, 3), 230, np.uint8)
+    obj = np.zeros((61, 75), np.uint8)
+    inner = np.zeros((61, 75), np.uint8)
+    cv2.circle(obj, (37, 30), 25, 1, -1)
+    cv2.circle(inner, (37, 30), 14, 1, -1)
+    obj, inner = obj > 0, inner > 0
+    img[obj], img[inner] = GREEN, DARK
+    return img, obj, {"contain": inner, "wrap-grasp": obj & ~inner}
+
+
+def _write_png(path, arr):
+    a = np.asarray(arr)
+    cv2.imwrite(str(path), a[..., ::-1] if a.ndim == 3 else a.astype(np.uint8) * 255)
+
+
+TASKS = [("transport", ""), ("hammering", "grasp"), ("handover", "NOT grasp"), ("pounding", "pound"),
+         ("pouring", "NOT contain"), ("cutting", "cut")]
+
+
+@pytest.fixture(scope="module")
+def database(tmp_path_factory):
+    """A user's own database: photos of any size, object and part masks, their tasks."""
+    root = tmp_path_factory.mktemp("userdb")
+    objects = []
+    for name, (img, obj, parts) in {"hammer": _hammer_reference(), "cup": _cup_reference()}.items():
+        _write_png(root / f"{name}.jpg" if name == "cup" else root / f"{name}.png", img)
+        _write_png(root / f"{name}_mask.png", obj)
+        affs = []
+        for a, m in parts.items():
+            _write_png(root / f"{name}_{a}.png", m)
+            affs.append({"name": a, "mask_path": f"{name}_{a}.png"})
+        objects.append({"name": name, "img_path": f"{name}.jpg" if name == "cup" else f"{name}.png",
+                        "mask_path": f"{name}_mask.png", "affordances": affs})
+    path = root / "database.json"
+    path.write_text(json.dumps({"objects": objects, "tasks": [{"name": n, "constraints": c} for n, c in TASKS]}))
+    return path
+
+
+def _scene(hammer_turn: int = 1):
+    """The hammer turned ``hammer_turn`` quarter turns counter-clockwise and the cup,
+    pasted on a grey table; returns the image, instance masks and the parts' masks."""
+    img = np.full((H, W, 3), 70, np.uint8)
+    masks, parts = [], []
+    himg, hobj, hparts = _hammer_reference()
+    cimg, cobj, cparts = _cup_reference()
+    for (ref_img, obj, ps), (y0, x0), turns in (((himg, hobj, hparts), (12, 14), hammer_turn),
+                                                ((cimg, cobj, cparts), (95, 140), 0)):
+        ys, xs = np.nonzero(obj)
+        sl = np.s_[ys.min():ys.max() + 1, xs.min():xs.max() + 1]
+        crop, m = np.rot90(ref_img[sl], turns), np.rot90(obj[sl], turns)
+        full = np.zeros((H, W), bool)
+        full[y0:y0 + m.shape[0], x0:x0 + m.shape[1]] = m
+        img[full] = crop[m]
+        masks.append(full)
+        pm = {}
+        for a, p in ps.items():
+            q = np.zeros((H, W), bool)
+            q[y0:y0 + m.shape[0], x0:x0 + m.shape[1]] = np.rot90(p[sl], turns)
+            pm[a] = q
+        parts.append(pm)
+    return img, masks, parts
+
+
+class FakeSegmenter:
+    """Returns given masks (plus one low-score detection the threshold must drop)."""
+
+    def __init__(self, masks, scores):
+        self.masks, self.scores, self.calls = list(masks), list(scores), 0
+
+    def __call__(self, image):
+        self.calls += 1
+        d = 6
+        n = len(self.masks)
+        out = {"boxes": np.zeros((d, 4), np.float32), "scores": np.zeros(d, np.float32),
+               "masks": np.zeros((d,) + image.shape[:2], bool), "num_valid": n}
+        for i, (m, s) in enumerate(zip(self.masks, self.scores)):
+            ys, xs = np.nonzero(m)
+            out["boxes"][i] = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) if len(ys) else 0
+            out["scores"][i], out["masks"][i] = s, m
+        return out
+
+
+def _unit(x):
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-9)
+
+
+def fake_embed(crops):
+    """Mostly a colour histogram (what the object is, whatever its pose), plus a weak
+    4 x 4 layout of mean colours (how it is turned), L2-normalised."""
+    x = np.asarray(crops, np.float32) / 255.0
+    n, s = x.shape[:2]
+    layout = _unit(x.reshape(n, 4, s // 4, 4, s // 4, 3).mean((2, 4)).reshape(n, -1))
+    q = np.minimum((x * 4).astype(np.int64), 3)
+    code = (q[..., 0] * 16 + q[..., 1] * 4 + q[..., 2]).reshape(n, -1)
+    on = x.reshape(n, -1, 3).sum(-1) > 0
+    hist = _unit(np.stack([np.bincount(c[m], minlength=64) for c, m in zip(code, on)]).astype(np.float32))
+    return _unit(np.concatenate([3 * hist, layout], axis=1))
+
+
+class CountingEmbed:
+    def __init__(self):
+        self.shapes = []
+
+    def __call__(self, crops):
+        self.shapes.append(np.shape(crops))
+        return fake_embed(crops)
+
+
+class FakeGrasps:
+    def __init__(self, grasps, scores):
+        self.grasps, self.scores = np.asarray(grasps, np.float32).reshape(-1, 5), np.asarray(scores, np.float32)
+
+    def __call__(self, image):
+        d = 10
+        n = len(self.scores)
+        out = {"grasps": np.zeros((d, 5), np.float32), "scores": np.zeros(d, np.float32),
+               "classes": np.zeros(d, np.int32), "boxes": np.zeros((d, 4), np.float32), "num_valid": n}
+        out["grasps"][:n], out["scores"][:n], out["classes"][:n] = self.grasps, self.scores, 1
+        return out
+
+
+class GeometricTransfer:
+    """A perfect transfer for exact copies: the reference part turned by the angle is
+    the target's part (both crops are magnified the same way). Records its inputs."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, key, ref_image, ref_obj, ref_part, angle, tgt_image, tgt_mask):
+        self.calls.append({"key": key, "part": ref_part.copy(), "obj": ref_obj.copy(), "angle": angle})
+        _, ms = ac.rotate(ref_image, np.stack([ref_obj, ref_part]), angle)
+        return cv2.resize(ms[1].astype(np.float32), tgt_mask.shape[::-1], interpolation=cv2.INTER_LINEAR)
+
+
+def _centre(mask):
+    """The centre of the mask pixel nearest the mask's centroid."""
+    ys, xs = np.nonzero(mask)
+    k = np.argmin((ys - ys.mean()) ** 2 + (xs - xs.mean()) ** 2)
+    return float(xs[k]) + 0.5, float(ys[k]) + 0.5
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def _pipeline(database, turn=1, grasps=None, scores=None, transfer=None, **kw):
+    img, masks, parts = _scene(turn)
+    # order: cup first, then the hammer, then a weak detection on the hammer's head
+    seg = FakeSegmenter([masks[1], masks[0], parts[0]["pound"]], [0.97, 0.95, 0.4])
+    if grasps is None:
+        hc, cc = _centre(parts[0]["grasp"]), _centre(parts[0]["pound"])
+        grasps = [(*hc, 20, 8, 0.0), (*cc, 20, 8, 0.0), (5.5, 5.5, 10, 5, 0.0), (*_centre(parts[1]["contain"]), 9, 4, 0.)]
+        scores = [0.8, 0.9, 0.99, 0.7]
+    ostog = OSTOG(seg, CountingEmbed(), FakeGrasps(grasps, scores), database, transfer=transfer or GeometricTransfer(),
+                  **kw)
+    return ostog, img, masks, parts, seg
+
+
+@pytest.mark.parametrize("task,want", [("hammering", "grasp"), ("handover", "NOT grasp"), ("transport", "all"),
+                                       ("pounding", "pound"), ("pouring", "all")])
+def test_every_relation_kind_gives_the_right_region(database, task, want):
+    ostog, img, masks, parts, _ = _pipeline(database)
+    res = ostog.predict(img, "hammer", task)
+    assert res.status == "ok", res.summary()
+    assert res.chosen_segment == 1 and res.rotation == 90          # the hammer, turned a quarter (CCW)
+    gt = {"grasp": parts[0]["grasp"], "pound": parts[0]["pound"], "NOT grasp": masks[0] & ~parts[0]["grasp"],
+          "all": masks[0]}[want]
+    assert _iou(res.task_region, gt) > 0.9, _iou(res.task_region, gt)
+    assert not (res.task_region & ~masks[0]).any()
+    # the most confident candidate whose centre is in the region (the 0.99 one is on the table)
+    best = {"grasp": 0, "pound": 1, "NOT grasp": 1, "all": 1}[want]
+    np.testing.assert_allclose(res.grasp, ostog.detect_grasps.grasps[best])
+    assert res.grasp_score == pytest.approx(ostog.detect_grasps.scores[best])
+    # the reference region handed over follows the constraint
+    db = ostog.database.objects["hammer"]
+    want_ref = {"grasp": db.parts["grasp"], "pound": db.parts["pound"], "NOT grasp": db.mask & ~db.parts["grasp"],
+                "all": db.mask}[want]
+    np.testing.assert_array_equal(res.reference_region, want_ref)
+    calls = ostog.transfer.calls
+    if want == "all":      # whole object: the matched segment itself, nothing transferred
+        assert not calls
+        np.testing.assert_array_equal(res.task_region, masks[0])
+    else:
+        ref = ostog.reference("hammer")
+        np.testing.assert_array_equal(calls[0]["part"], into_segment(want_ref, ref.transform))
+        assert calls[0]["angle"] == 90
+
+
+def test_in_region_flags_and_the_threshold(database):
+    ostog, img, masks, parts, _ = _pipeline(database)
+    res = ostog.predict(img, "hammer", "hammering")
+    # candidates come sorted by score: 0.99 (table), 0.9 (head), 0.8 (handle), 0.7 (cup)
+    np.testing.assert_allclose(res.candidates.scores, [0.99, 0.9, 0.8, 0.7], rtol=1e-6)
+    assert res.in_region.tolist() == [False, False, True, False]
+    # a candidate at exactly 0.5 is not one (> 0.5), even inside the region
+    hc = _centre(parts[0]["grasp"])
+    ostog2, *_ = _pipeline(database, grasps=[(*hc, 20, 8, 0.0)], scores=[0.5])
+    res2 = ostog2.predict(img, "hammer", "hammering")
+    assert len(res2.candidates) == 0 and res2.status == "no_grasp_in_region"
+
+
+def test_rotation_choice_includes_zero_and_follows_the_scene(database):
+    for turn, want in ((0, 0), (1, 90), (2, 180), (3, 270)):
+        ostog, img, masks, parts, _ = _pipeline(database, turn=turn)
+        res = ostog.predict(img, "hammer", "hammering")
+        assert res.rotation == want, (turn, res.rotation_distances)
+        assert int(np.argmin(res.rotation_distances)) == ROTATIONS.index(want)
+        assert _iou(res.task_region, parts[0]["grasp"]) > 0.85
+
+
+def test_rotation_choice_with_a_fake_embedder_preferring_135(database):
+    ostog, img, *_ = _pipeline(database)
+    scene = ostog.analyse(img)
+    e = np.eye(8, dtype=np.float32)
+    ostog.embed_reference = lambda x: np.concatenate([e, np.zeros((len(x) - 8, 8), np.float32)])
+    ostog._references.clear()
+    scene.embeddings = np.tile(e[ROTATIONS.index(135)], (len(scene.segments), 1))
+    angle, d = ostog.choose_rotation(scene, 0, "hammer")
+    assert angle == 135 and d[ROTATIONS.index(135)] == pytest.approx(0.0)
+
+
+def test_segments_are_embedded_in_one_padded_call_and_threshold_drops(database):
+    ostog, img, masks, parts, seg = _pipeline(database, max_segments=4)
+    scene = ostog.analyse(img)
+    assert len(scene.segments) == 2 and scene.dropped["below segment threshold"] == 1
+    assert ostog.embed.shapes == [(4, 256, 256, 3)]
+    # the matcher's crops are the training segments' crops
+    crop, _, _ = magnified_segment(img, masks[0], 256)
+    np.testing.assert_array_equal(scene.crops[1], crop)
+    ostog.reason(scene, "hammer", "hammering")
+    ostog.reason(scene, "cup", "transport")
+    # + the 8 turned references of each object (2 calls of 4: one shape), then cached
+    assert ostog.embed.shapes == [(4, 256, 256, 3)] * 5
+    ostog.reason(scene, "hammer", "handover")
+    assert len(ostog.embed.shapes) == 5 and seg.calls == 1
+    res = ostog.reason(scene, "cup", "pouring")               # NOT contain on the cup: the ring
+    assert res.chosen_segment == 0
+    assert _iou(res.task_region, masks[1] & ~parts[1]["contain"]) > 0.85
+    assert set(res.timings_ms) >= {"segment", "magnify", "embed", "grasps", "reference", "match", "transfer",
+                                   "select", "total"}
+
+
+def test_no_segment_no_match_and_no_grasp_are_outcomes(database):
+    img, masks, parts = _scene()
+    empty = OSTOG(FakeSegmenter([], []), fake_embed, FakeGrasps([], []), database, transfer=GeometricTransfer())
+    res = empty.predict(img, "hammer", "hammering")
+    assert res.status == "no_segment" and res.grasp is None and res.chosen_segment == -1 and res.message
+    weak = OSTOG(FakeSegmenter([masks[0]], [0.5]), fake_embed, FakeGrasps([], []), database,
+                 transfer=GeometricTransfer())
+    assert weak.predict(img, "hammer", "hammering").status == "no_segment"
+    ostog, *_ = _pipeline(database, max_match_distance=1e-6)
+    res = ostog.predict(img, "hammer", "hammering")
+    assert res.status == "no_match" and res.chosen_segment == -1 and len(res.match_distances) == 2
+    ostog, *_ = _pipeline(database, grasps=[(5.5, 5.5, 10, 5, 0.0)], scores=[0.99])
+    res = ostog.predict(img, "hammer", "hammering")
+    assert res.status == "no_grasp_in_region" and res.grasp is None and res.task_region.any()
+    assert "ok" not in res.summary().split(":")[2]
+
+
+def test_bad_names_list_the_known_ones_before_any_compute(database):
+    ostog, img, masks, parts, seg = _pipeline(database)
+    with pytest.raises(ValueError, match=r"unknown object 'spoon'.*known objects: hammer, cup"):
+        ostog.predict(img, "spoon", "hammering")
+    with pytest.raises(ValueError, match=r"unknown task 'sawing'.*known tasks: transport, hammering"):
+        ostog.predict(img, "hammer", "sawing")
+    with pytest.raises(ValueError, match=r"'cutting' needs affordance 'cut'.*'hammer' lacks \(it has: grasp, pound\)"):
+        ostog.predict(img, "hammer", "cutting")
+    assert seg.calls == 0 and not ostog.embed.shapes
+    with pytest.raises(ValueError, match=r"\[H, W, 3\] uint8"):
+        ostog.predict(img.astype(np.float32), "hammer", "hammering")
+
+
+@pytest.mark.slow
+def test_real_affcorrs_transfers_the_part_onto_the_matched_object(database):
+    """The default transfer (AffCorrs, classical extractor) on the turned hammer."""
+    from jaxtog.models.extractors import make_extractor
+    cfg = ac.AffCorrsConfig(kmeans_iters=30, k_target=16, k_target_bg=8)
+    img, masks, parts = _scene(1)
+    ostog = OSTOG(FakeSegmenter([masks[1], masks[0]], [0.97, 0.95]), fake_embed,
+                  FakeGrasps([(*_centre(parts[0]["grasp"]), 20, 8, 0.0)], [0.8]), database,
+                  make_extractor("classical"), affcorrs_config=cfg)
+    scene = ostog.analyse(img)
+    res = ostog.reason(scene, "hammer", "hammering")
+    assert res.rotation == 90 and res.status == "ok", res.summary()
+    assert _iou(res.task_region, parts[0]["grasp"]) > 0.6, _iou(res.task_region, parts[0]["grasp"])
+    res = ostog.reason(scene, "hammer", "handover")
+    assert _iou(res.task_region, parts[0]["pound"]) > 0.6, _iou(res.task_region, parts[0]["pound"])
