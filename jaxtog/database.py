@@ -19,7 +19,9 @@ Paths are relative to the JSON file's folder (absolute paths are kept). A task's
 Affordance names must be in :data:`jaxtog.affordances.AFFORDANCES`. :func:`load_database`
 reads every image and mask once and validates the whole file, so a broken entry fails at
 load time with a :class:`DatabaseError` naming the JSON file, the entry (``objects[2]
-'hammer'``) and the field, never later inside the pipeline. Adding an object or a task is
+'hammer'``) and the field, never later inside the pipeline. An object mask must be
+non-empty and every part mask must overlap its object; a database is a handful of curated
+entries, so a broken one is an error rather than a skip. Adding an object or a task is
 adding one entry: nothing is trained on the database.
 """
 from __future__ import annotations
@@ -154,10 +156,10 @@ def _read(loader, path: Path, where: str) -> np.ndarray:
         raise DatabaseError(f"{where}: unreadable image: {e}") from None
 
 
-def _check_mask(mask: np.ndarray, image: np.ndarray, path: Path, where: str) -> None:
+def _check_mask(mask: np.ndarray, image: np.ndarray, path: Path, where: str, image_path: Path) -> None:
     if mask.shape != image.shape[:2]:
         raise DatabaseError(f"{where}: mask {path} is {mask.shape[0]}x{mask.shape[1]} (HxW), "
-                            f"the image is {image.shape[0]}x{image.shape[1]}")
+                            f"the image is {image.shape[0]}x{image.shape[1]} ({image_path})")
 
 
 def _load_object(entry: Any, base: Path, where: str) -> ReferenceObject:
@@ -167,7 +169,7 @@ def _load_object(entry: Any, base: Path, where: str) -> ReferenceObject:
     mask_path = _resolve(base, _field(entry, "mask_path", where))
     image = _read(io.read_rgb, img_path, f"{where}.img_path")
     mask = _read(io.read_binary_mask, mask_path, f"{where}.mask_path")
-    _check_mask(mask, image, mask_path, f"{where}.mask_path")
+    _check_mask(mask, image, mask_path, f"{where}.mask_path", img_path)
     if not mask.any():
         raise DatabaseError(f"{where}.mask_path: mask {mask_path} is empty (no pixel >= 128)")
     affs = entry.get("affordances", [])
@@ -185,7 +187,10 @@ def _load_object(entry: Any, base: Path, where: str) -> ReferenceObject:
             raise DatabaseError(f"{aw}.name: duplicate affordance {aname!r} in object {name!r}")
         apath = _resolve(base, _field(aff, "mask_path", aw))
         amask = _read(io.read_binary_mask, apath, f"{aw}.mask_path")
-        _check_mask(amask, image, apath, f"{aw}.mask_path")
+        _check_mask(amask, image, apath, f"{aw}.mask_path", img_path)
+        if not (amask & mask).any():
+            # An empty part would make every task on it transfer nothing.
+            raise DatabaseError(f"{aw}.mask_path: part mask {apath} has no pixel inside the object mask")
         parts[aname] = amask
         part_paths[aname] = apath
     return ReferenceObject(name=name, image=image, mask=mask, parts=parts,
@@ -200,13 +205,17 @@ def _load_task(entry: Any, where: str) -> Task:
 
 
 def _read_json(path: Path) -> Any:
-    path = io.require_file(path, "database JSON")
+    data = io.read_bytes(path, "database JSON")
     try:
-        return json.loads(path.read_text())
+        return json.loads(data.decode("utf-8"))
     except json.JSONDecodeError as e:
         raise DatabaseError(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
     except UnicodeDecodeError as e:
-        raise DatabaseError(f"{path}: not a text file ({e})") from None
+        raise DatabaseError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason})") from None
+    except RecursionError:
+        raise DatabaseError(f"{path}: JSON nested too deeply to be a database") from None
+    except ValueError as e:                      # e.g. an integer of more than 4300 digits
+        raise DatabaseError(f"{path}: invalid JSON ({e})") from None
 
 
 def database_from_dict(data: Any, base_dir: str | Path, source: str = "<database>") -> Database:

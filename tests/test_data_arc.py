@@ -62,3 +62,20 @@ def test_errors_name_file_and_line(tmp_path):
         read_observed(small)
     with pytest.raises(FileNotFoundError, match="missing ARC image-matching data folder"):
         load_arc(tmp_path / "absent")
+
+
+@pytest.mark.parametrize("file, content, match", [
+    ("train-labels.txt", "1\n1\n123456789012345678901234567890\n2\n", r"train-labels\.txt:3: label must be a positive"),
+    ("train-labels.txt", "1\n1\n4294967296\n2\n", r"train-labels\.txt:3: label must be a positive"),   # > int32
+    ("train-labels.txt", "1\n1\n\u0662\n2\n", r"train-labels\.txt:3: label must be a positive"),       # Arabic 2
+    ("test-other-objects-list.txt", "1,2,0\n2 3 " + "9" * 400 + "\n3,1,0\n", r"list\.txt:2: candidate labels"),
+    ("test-other-objects-list.txt", "1,2,0\n2 3 4\n3,1,0\n", r"list\.txt:2: candidate label 4 above the 3"),
+    ("test-imgs.txt", "data/test-imgs/" + "x" * 300 + ".png\n2\n3\n", r"test-imgs\.txt:1: image 'data/test-imgs/xxx"),
+    ("test-labels.txt", b"1\n\xff2\n3\n", r"test-labels\.txt: ARC label list is not UTF-8"),
+])
+def test_bad_lines_are_errors_naming_file_and_line(tmp_path, file, content, match):
+    root = _tree(tmp_path)
+    (root / file).write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(io.DatasetError, match=match):
+        load_arc(root, "train")
+        load_arc(root, "test")

@@ -6,6 +6,7 @@ import pytest
 
 from jaxtog.data import io
 from jaxtog.data.cornell import Cornell, read_pcd_depth
+from jaxtog.data.schema import SkipCounter
 from jaxtog.geometry import grasp_to_corners
 
 from reader_fixtures import CORNELL_FIRST as FIRST, CORNELL_SECOND as SECOND
@@ -49,7 +50,7 @@ def test_point_cloud_depth(tmp_path):
     assert (s.depth > 0).sum() == 2
     (tmp_path / "01" / "pcd0100.txt").write_text(pcd + "1 2 3 4\n")
     with pytest.raises(io.DatasetError, match=r"pcd0100.txt:6: expected 'x y z rgb index'"):
-        read_pcd_depth(tmp_path / "01" / "pcd0100.txt", (480, 640))
+        read_pcd_depth(tmp_path / "01" / "pcd0100.txt", SkipCounter())
 
 
 @pytest.mark.parametrize("kwargs, exc, match", [
@@ -71,3 +72,22 @@ def test_missing_image(tmp_path):
     _write(tmp_path)
     with pytest.raises(FileNotFoundError, match=r"no pcd0200r.png"):
         Cornell(tmp_path, ids=[100, 200])
+
+
+def test_bad_depth_and_grasps_never_reach_the_sample(tmp_path):
+    pcd = "# .PCD v.7\nDATA ascii\n1 2 nan 0 0\n1 2 -750 0 1\n1 2 1e300 0 2\n1 2 800 0 3\n"
+    _write(tmp_path, pos=FIRST + "253 319.7\n309 324\n307 350\n251 1e39\n", pcd=pcd)
+    ds = Cornell(tmp_path)
+    s = ds[0]
+    assert s.depth[0, :4].tolist() == pytest.approx([0, 0, 0, 0.8]) and np.isfinite(s.depth).all()
+    assert s.grasp_valid.sum() == 1
+    # A corner at y = 1e39 makes the jaw ~5e38: finite in float64, inf in float32.
+    assert ds.skips.counts == {io.SKIP_BAD_DEPTH: 3, "grasp with NaN/inf (in float32)": 1}
+
+
+def test_no_positive_grasp_means_no_instance(tmp_path):
+    _write(tmp_path, pos="")
+    ds = Cornell(tmp_path, depth=None)
+    s = ds[0]
+    assert s.num_instances == 0 and s.boxes.shape == (0, 4) and s.grasps.shape[0] == 0
+    assert ds.skips.counts == {"instance with an empty mask or box, dropped": 1}

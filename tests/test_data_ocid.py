@@ -135,3 +135,49 @@ def test_broken_split_file(tree):
     with pytest.raises(FileNotFoundError, match="validation_0.txt: missing split file"):
         OCIDGrasp(tree, "validation_0")
     assert OCID_CLASSES[31] == "unknown" and len(OCID_CLASSES) == 32
+
+
+def test_bad_numbers_are_counted_skips_not_crashes(tree):
+    """A corner of 2e39 (an inf centre in float32), w = 0 and a centre 3 image widths away
+    are each skipped and counted with file:line; the good grasps are still read."""
+    ann = tree / SEQ / "Annotations_per_class" / "result_a" / "2" / "result_a.txt"
+    ann.write_text(_rect(10, 12, 20, 12, 20, 16, 10, 16)            # good, ball 1
+                   + _rect(2e39, 12, 20, 12, 20, 16, 10, 16)        # centre inf in float32
+                   + _rect(10, 12, 10, 12, 10, 16, 10, 16)          # opening 0
+                   + _rect(200, 12, 210, 12, 210, 16, 200, 16))     # centre x = 205 > 2 * 64
+    ds = OCIDGrasp(tree, "training_0")
+    s = ds[0]
+    assert s.grasp_valid.sum(1).tolist() == [1, 1, 0]
+    assert ds.skips.counts == {"grasp with NaN/inf (in float32)": 1, "grasp with width or height <= 0": 1,
+                               "grasp reaching more than one image size outside the image": 1}
+    assert ds.skips.examples["grasp with width or height <= 0"].endswith("result_a.txt:9")
+
+
+@pytest.mark.parametrize("content, match", [
+    ("2,\u00b2,2\n", r"labels.txt:1: '\u00b2' is neither a class id"),          # '²'.isdigit() is True
+    ("2,123456789012345678901234567890,2\n", r"labels.txt:1: '1234567890"),
+    (b"2,8,\xff2\n", r"labels.txt: labels.txt is not UTF-8 text"),
+])
+def test_labels_need_ascii_ids_and_utf8(tree, content, match):
+    f = tree / SEQ / "labels.txt"
+    f.write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(io.DatasetError, match=match):
+        OCIDGrasp(tree, "training_0")[0]
+
+
+def test_split_errors_name_the_split_file(tree):
+    (tree / "data_split" / "training_0.txt").write_bytes(b"\xff\xfe" + f"{SEQ},result_a.png\n".encode("utf-16-le"))
+    with pytest.raises(io.DatasetError, match=r"training_0.txt: split file is not UTF-8"):
+        OCIDGrasp(tree, "training_0")
+    (tree / "data_split" / "training_0.txt").write_text(f"{SEQ}x,result_a.png\n")
+    with pytest.raises(io.MissingFileError, match=rf"entry '{SEQ}x,result_a.png' of .*training_0.txt"):
+        OCIDGrasp(tree, "training_0")[0]
+
+
+def test_instances_without_grasp_class_count_their_grasps(tree):
+    cv2.imwrite(str(tree / SEQ / "seg_mask_instances_combi" / "result_a.png"), np.zeros((H, W), np.uint8))
+    ds = OCIDGrasp(tree, "training_0")
+    s = ds[0]
+    assert s.num_instances == 0 and s.boxes.shape == (0, 4) and s.masks.shape == (0, H, W)
+    # class 2's file: 4 finite rectangles (+1 NaN), class 8's: 1 -- all without an instance.
+    assert ds.skips.counts == {"rectangle with NaN/inf": 1, "grasp of a class no instance of the image has": 5}

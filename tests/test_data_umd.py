@@ -54,3 +54,27 @@ def test_bad_mat_and_split(tmp_path):
     (tmp_path / "novel_split.txt").write_text("1 knife\n3 mug\n")
     with pytest.raises(io.DatasetError, match=r"novel_split.txt:2: expected '<1\|2> <name>'"):
         UMD(tmp_path, "novel")
+
+
+@pytest.mark.parametrize("lab, match", [
+    (np.where(_label() > 0, np.nan, 0.0), r"gt_label has NaN/inf or fractional values"),   # was -2147483648
+    (_label() + 0.5, r"gt_label has NaN/inf or fractional values"),
+    (_label().astype(np.complex64), r"gt_label has dtype complex64"),
+    ({"a": 1}, r"gt_label has dtype \["),
+    (np.stack([_label()] * 2, -1), r"gt_label has shape \(48, 64, 2\)"),
+])
+def test_label_mat_must_hold_integer_ids(tmp_path, lab, match):
+    _frame(tmp_path, lab=lab)
+    with pytest.raises(io.DatasetError, match="label.mat: " + match):
+        UMD(tmp_path)[0]
+
+
+def test_empty_label_drops_the_instance(tmp_path):
+    _frame(tmp_path, lab=np.zeros((H, W), np.uint8))
+    ds = UMD(tmp_path)
+    s = ds[0]
+    assert s.num_instances == 0 and s.affordance_masks.shape == (14, H, W)
+    assert ds.skips.counts == {"instance with an empty mask or box, dropped": 1}
+    (tmp_path / "novel_split.txt").write_bytes(b"1 knife\n2 m\xe9g\n")
+    with pytest.raises(io.DatasetError, match="novel_split.txt: split file is not UTF-8"):
+        UMD(tmp_path, "novel")

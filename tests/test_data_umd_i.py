@@ -1,6 +1,7 @@
 """UMD_i reader: the real 94 objects, and broken fixture folders."""
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -92,4 +93,26 @@ def test_truncated_image(tmp_path):
     rgb = next((tmp_path / "knife_01").glob("*_rgb.jpg"))
     rgb.write_bytes(rgb.read_bytes()[:20])
     with pytest.raises(io.DatasetError, match="_rgb.jpg: cannot decode colour image"):
+        load_umd_i_object(tmp_path / "knife_01")
+
+
+@pytest.mark.parametrize("rank, match", [
+    (np.zeros((48, 64, 7), dtype=[("a", "u1"), ("b", "f4")]), r"label_rank has dtype \["),   # was a TypeError
+    (np.full((48, 64, 7), np.nan), r"label_rank has NaN/inf or fractional values"),
+    (np.full((48, 64, 7), -1, np.int8), r"label_rank ids span -1..-1, expected 0..255"),
+])
+def test_label_rank_must_hold_integer_ranks(tmp_path, rank, match):
+    _write_object(tmp_path / "knife_01")
+    np.save(next((tmp_path / "knife_01").glob("*_label_rank.npy")), rank)
+    with pytest.raises(io.DatasetError, match="_label_rank.npy: " + match):
+        load_umd_i_object(tmp_path / "knife_01")
+
+
+def test_empty_mask_or_missing_file_is_an_error_naming_it(tmp_path):
+    _write_object(tmp_path / "knife_01")
+    cv2.imwrite(str(next((tmp_path / "knife_01").glob("*_mask.jpg"))), np.zeros((48, 64), np.uint8))
+    with pytest.raises(io.DatasetError, match=r"knife_01_00000001_mask.jpg: object mask is empty"):
+        load_umd_i_object(tmp_path / "knife_01")
+    next((tmp_path / "knife_01").glob("*_depth.png")).unlink()
+    with pytest.raises(io.MissingFileError, match=r"missing \*_depth.png \(.*knife_01_00000001_depth.png\)"):
         load_umd_i_object(tmp_path / "knife_01")

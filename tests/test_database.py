@@ -171,3 +171,23 @@ def test_missing_and_invalid_json_file(tmp_path):
     bad.write_text('{"objects": [],\n "tasks": [,]}')
     with pytest.raises(DatabaseError, match=r"bad\.json:2: invalid JSON"):
         load_database(bad)
+
+
+def test_deep_nesting_huge_ints_and_empty_parts_are_database_errors(tmp_path):
+    path = _build(tmp_path)
+    path.write_text('{"objects": ' + "[" * 100_000 + "]" * 100_000 + ', "tasks": []}')
+    with pytest.raises(DatabaseError, match=r"database\.json: JSON nested too deeply"):   # was a RecursionError
+        load_database(path)
+    path.write_text('{"objects": [], "tasks": [], "n": ' + "9" * 5000 + "}")
+    with pytest.raises(DatabaseError, match=r"database\.json: invalid JSON"):
+        load_database(path)
+    path.write_bytes(b'{"objects": [], "tasks": [{"name": "caf\xe9", "constraints": ""}]}')
+    with pytest.raises(DatabaseError, match=r"database\.json: not UTF-8"):
+        load_database(path)
+    path = _build(tmp_path / "b", _set(["objects", 0, "img_path"], "x" * 300 + ".png"))
+    with pytest.raises(DatabaseError, match=r"objects\[0\] 'hammer'\.img_path: file not found"):
+        load_database(path)
+    path = _build(tmp_path / "c", lambda d, root: _write_png(root / "masks" / "hammer_grasp.png",
+                                                             np.zeros((H, W), bool)))
+    with pytest.raises(DatabaseError, match=r"affordances\[0\] 'grasp'\.mask_path: part mask .* has no pixel inside"):
+        load_database(path)

@@ -37,7 +37,10 @@ The brief for this module guessed split files named ``train-split.txt`` /
 Observed images are 640x480 camera frames that the reference crops to the bin region
 ``(x1, y1, x2, y2) = (120, 30, 520, 430)`` (``image.crop(img,120,30,520,430)`` in
 test.lua) before resizing; product images are used whole. No masks exist, so a
-segment is the whole (cropped) image. Errors name the list file and line.
+segment is the whole (cropped) image. Errors name the list file and line: the lists are
+aligned line by line (image i has label i and candidate row i), so a bad line is an error,
+not a skip. Labels are ASCII integers 1 .. 2**31 - 1 (and at most the number of
+test-item-data folders for the test split, candidates included).
 """
 from __future__ import annotations
 
@@ -54,6 +57,7 @@ from jaxtog.data.segments import SegmentSet
 
 OBSERVED_CROP = (120, 30, 520, 430)
 SPLITS = ("train", "test")
+MAX_LABEL = int(np.iinfo(np.int32).max)
 
 
 @dataclasses.dataclass
@@ -81,19 +85,21 @@ class ArcSplit:
     candidates: list[tuple[int, ...]] | None = None
 
 
-def _lines(path: Path) -> list[tuple[int, str]]:
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError as e:
-        raise DatasetError(f"{path}: not a text file ({e})") from None
-    return [(i, l.strip()) for i, l in enumerate(text.splitlines(), start=1) if l.strip()]
+def _label(token: str, where: str, what: str = "label") -> int:
+    value = io.parse_int(token)
+    if value is None or not 1 <= value <= MAX_LABEL:
+        raise DatasetError(f"{where}: {what} must be a positive integer (at most {MAX_LABEL}), got {token!r}")
+    return value
 
 
 def _resolve_image(root: Path, rel: str, where: str) -> Path:
     p = Path(rel)
     for cand in ([p] if p.is_absolute() else [root.parent / p, root / p]):
-        if cand.is_file():
-            return cand
+        try:
+            if cand.is_file():
+                return cand
+        except OSError:                  # e.g. a name longer than the file system allows
+            continue
     raise io.MissingFileError(f"{where}: image {rel!r} not found (tried relative to {root.parent} and {root})")
 
 
@@ -102,27 +108,30 @@ def read_image_list(root: str | Path, images_file: str, labels_file: str) -> tup
     root = Path(root)
     ipath = io.require_file(root / images_file, "ARC image list")
     lpath = io.require_file(root / labels_file, "ARC label list")
-    imgs, labs = _lines(ipath), _lines(lpath)
+    imgs, labs = io.text_lines(ipath, "ARC image list"), io.text_lines(lpath, "ARC label list")
     if len(imgs) != len(labs):
         raise DatasetError(f"{ipath} has {len(imgs)} images but {lpath} has {len(labs)} labels")
     paths = [_resolve_image(root, line, f"{ipath}:{n}") for n, line in imgs]
-    labels = []
-    for n, line in labs:
-        if not re.fullmatch(r"\d+", line) or int(line) < 1:
-            raise DatasetError(f"{lpath}:{n}: label must be a positive integer, got {line!r}")
-        labels.append(int(line))
+    labels = [_label(line, f"{lpath}:{n}") for n, line in labs]
     return paths, np.asarray(labels, np.int32)
 
 
-def read_candidates(path: str | Path) -> list[tuple[int, ...]]:
-    """``test-other-objects-list.txt`` -> per line the candidate labels (0 padding dropped)."""
-    path = io.require_file(path, "ARC candidate list")
+def read_candidates(path: str | Path, num_classes: int | None = None) -> list[tuple[int, ...]]:
+    """``test-other-objects-list.txt`` -> per line the candidate labels (0 padding dropped).
+
+    Labels are integers (dlmread may write ``3.0``); with ``num_classes`` each must be at
+    most that.
+    """
     out = []
-    for n, line in _lines(path):
-        toks = [t for t in re.split(r"[,\s]+", line) if t]
-        if not all(re.fullmatch(r"\d+(\.0*)?", t) for t in toks):
+    top = MAX_LABEL if num_classes is None else num_classes
+    for n, line in io.text_lines(path, "ARC candidate list"):
+        toks = [re.sub(r"\.0*$", "", t) for t in re.split(r"[,\s]+", line) if t]
+        values = [io.parse_int(t) for t in toks]
+        if any(v is None or v < 0 for v in values):
             raise DatasetError(f"{path}:{n}: candidate labels must be integers, got {line!r}")
-        out.append(tuple(int(float(t)) for t in toks if float(t) > 0))
+        if any(v > top for v in values):
+            raise DatasetError(f"{path}:{n}: candidate label {max(values)} above the {top} test objects")
+        out.append(tuple(v for v in values if v > 0))
     return out
 
 
@@ -159,7 +168,7 @@ def load_arc(root: str | Path, split: str = "train") -> ArcSplit:
     out.known = np.array([n.lower() in known for n in names], bool)
     cand = root / "test-other-objects-list.txt"
     if cand.is_file():
-        out.candidates = read_candidates(cand)
+        out.candidates = read_candidates(cand, len(names))
         if len(out.candidates) != len(images):
             raise DatasetError(f"{cand} has {len(out.candidates)} lines for {len(images)} test images")
     return out

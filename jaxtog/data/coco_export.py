@@ -65,10 +65,15 @@ def samples_to_coco(samples: Iterable[Sample], *, segmentation: str = "rle",
         get their box as the polygon either way.
       category_id_offset: added to reader ids; None = 1 if any reader id is 0 else 0.
       image_root: ``file_name`` relative to this folder when possible.
+
+    Each sample is checked with :meth:`Sample.validate` first (ValueError naming its
+    path), so no NaN, empty box or far-out grasp is written.
     """
     if segmentation not in ("rle", "polygon"):
         raise ValueError(f"segmentation must be 'rle' or 'polygon', got {segmentation!r}")
     samples = list(samples)
+    for i, s in enumerate(samples, start=1):
+        s.validate(str(s.meta.get("path", f"sample {i}")))
     names: dict[int, str] = {}
     for s in samples:
         for cid, name in zip(s.category_ids.tolist(), s.category_names):
@@ -109,5 +114,5 @@ def save_coco(samples: Iterable[Sample], path: str | Path, **kwargs) -> dict:
     coco = samples_to_coco(samples, **kwargs)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(coco))
+    path.write_text(json.dumps(coco, allow_nan=False))
     return coco

@@ -3,15 +3,27 @@
 Every function here fails with a :class:`DatasetError` (or :class:`MissingFileError` for
 absent files) whose message names the file -- and, for text files, the line -- and says
 what is wrong, so a broken dataset never surfaces as a crash deep inside numpy or JAX.
+
+The rule every reader follows: a file that cannot be read raises :class:`DatasetError`
+naming it; a record that is wrong (a grasp, an instance, a depth pixel) is left out and
+counted in the reader's :class:`~jaxtog.data.schema.SkipCounter` with its reason; nothing
+non-finite, non-positive-sized or far outside the image reaches a Sample (the grasp and
+box checks are in :mod:`jaxtog.data.schema`, the file-level ones here). Depth: a NaN, inf,
+negative or over-1-km value becomes 0, the "no reading" value of every depth format here,
+and is counted per pixel (:func:`clean_depth`).
 """
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Iterator, Sequence
 
 import cv2
 import numpy as np
+
+from jaxtog.data.schema import SkipCounter, clean_grasps
+from jaxtog.geometry import corners_to_grasp
 
 
 class DatasetError(ValueError):
@@ -22,26 +34,70 @@ class MissingFileError(DatasetError, FileNotFoundError):
     """A file the layout requires is absent."""
 
 
+# Depth beyond this many metres is a corrupt value, not a reading (see clean_depth).
+MAX_DEPTH_M = 1000.0
+SKIP_BAD_DEPTH = "depth pixel NaN/inf/negative/over 1 km, set to 0 (no reading)"
+_INT = re.compile(r"-?[0-9]{1,18}")
+
+
+def _exists(path: Path, test, what: str) -> bool:
+    try:
+        return test(path)
+    except OSError as e:              # e.g. a name longer than the file system allows
+        raise MissingFileError(f"{path}: cannot look up {what} ({e.strerror or e})") from None
+
+
 def require_file(path: str | Path, what: str = "file") -> Path:
     """``path`` as a Path; raises :class:`MissingFileError` if it is not a file."""
     path = Path(path)
-    if not path.is_file():
+    if not _exists(path, Path.is_file, what):
         raise MissingFileError(f"{path}: missing {what}")
     return path
 
 
 def require_dir(path: str | Path, what: str = "folder") -> Path:
     path = Path(path)
-    if not path.is_dir():
+    if not _exists(path, Path.is_dir, what):
         raise MissingFileError(f"{path}: missing {what}")
     return path
 
 
-def _imread(path: str | Path, flags: int, what: str) -> np.ndarray:
+def read_bytes(path: str | Path, what: str = "file") -> bytes:
+    """The bytes of a required file; OS errors become :class:`DatasetError` naming it."""
     path = require_file(path, what)
-    # np.fromfile + imdecode copes with any path characters and never returns a partial
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read {what} ({e.strerror or e})") from None
+
+
+def text_lines(path: str | Path, what: str = "text file") -> list[tuple[int, str]]:
+    """``[(line number, stripped line)]`` of the non-blank lines of a UTF-8 text file.
+
+    The one way readers open text: a file that is not UTF-8 raises :class:`DatasetError`
+    naming it (never a bare UnicodeDecodeError).
+    """
+    path = Path(path)
+    try:
+        text = read_bytes(path, what).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: {what} is not UTF-8 text (byte {e.start}: {e.reason})") from None
+    return [(i, line.strip()) for i, line in enumerate(text.splitlines(), start=1) if line.strip()]
+
+
+def parse_int(token: str) -> int | None:
+    """An ASCII decimal integer (optional '-', at most 18 digits) or None.
+
+    Stricter than ``int()``/``str.isdigit()``, which accept '²', Arabic-Indic digits,
+    '1_000' and numbers of any length.
+    """
+    return int(token) if _INT.fullmatch(token) else None
+
+
+def _imread(path: str | Path, flags: int, what: str) -> np.ndarray:
+    # np.frombuffer + imdecode copes with any path characters and never returns a partial
     # image silently: a truncated or foreign file gives None.
-    data = np.fromfile(str(path), np.uint8)
+    data = np.frombuffer(read_bytes(path, what), np.uint8)
     img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
         raise DatasetError(f"{path}: cannot decode {what} (empty, truncated or not an image)")
@@ -53,7 +109,7 @@ def read_rgb(path: str | Path) -> np.ndarray:
     img = _imread(path, cv2.IMREAD_COLOR, "colour image")
     if img.dtype != np.uint8:
         raise DatasetError(f"{path}: colour image has dtype {img.dtype}, expected 8-bit")
-    return np.ascontiguousarray(img[..., ::-1])
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)          # ~20x faster than a reversed-stride copy
 
 
 def read_gray(path: str | Path, what: str = "grey image") -> np.ndarray:
@@ -93,19 +149,58 @@ def read_depth_mm(path: str | Path) -> np.ndarray:
     return img.astype(np.float32) / 1000.0
 
 
-def read_depth_float(path: str | Path, scale: float = 1.0) -> np.ndarray:
-    """Float (e.g. tiff) depth -> ``[H, W] float32`` times ``scale``."""
+def read_depth_float(path: str | Path, skips: SkipCounter, scale: float = 1.0) -> np.ndarray:
+    """Float (e.g. tiff) depth -> ``[H, W] float32`` times ``scale``, cleaned by :func:`clean_depth`."""
     img = _imread(path, cv2.IMREAD_ANYDEPTH, "depth image")
     if img.ndim != 2:
         raise DatasetError(f"{path}: depth image has shape {img.shape}, expected one channel")
-    return img.astype(np.float32) * np.float32(scale)
+    with np.errstate(over="ignore", invalid="ignore"):
+        depth = img.astype(np.float32) * np.float32(scale)
+    return clean_depth(depth, path, skips)
 
 
-def check_size(arr: np.ndarray, size: tuple[int, int], path: str | Path, what: str) -> None:
-    """Raise naming ``path`` if ``arr``'s first two dims are not ``size`` = (H, W)."""
+def clean_depth(depth: np.ndarray, path: str | Path, skips: SkipCounter) -> np.ndarray:
+    """``[H, W]`` depth in metres with NaN, inf, negative and > :data:`MAX_DEPTH_M` values set to 0.
+
+    0 is "no reading" in every depth format here, so a bad pixel becomes a missing one
+    rather than rejecting the image; each such pixel is counted in ``skips`` (a
+    SkipCounter) under :data:`SKIP_BAD_DEPTH`.
+    """
+    depth = np.asarray(depth, np.float32)
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.isfinite(depth) & (depth >= 0) & (depth <= MAX_DEPTH_M))
+    n = int(bad.sum())
+    if n:
+        depth = np.where(bad, np.float32(0), depth)
+        skips.skip(SKIP_BAD_DEPTH, f"{path} ({n} pixels)", n)
+    return depth
+
+
+def integer_labels(arr: np.ndarray, path: str | Path, what: str, low: int, high: int) -> np.ndarray:
+    """A label array (e.g. from .mat or .npy) -> int32, if every value is an integer in [low, high].
+
+    Integer and bool arrays are accepted, float arrays only when all values are whole
+    numbers (NaN is not: cast, it would become -2147483648); any other dtype (structured,
+    complex, strings, objects) raises :class:`DatasetError` naming ``path``.
+    """
+    arr = np.asarray(arr)
+    if arr.dtype.kind == "f":
+        if not np.isfinite(arr).all() or (arr != np.round(arr)).any():
+            raise DatasetError(f"{path}: {what} has NaN/inf or fractional values, expected integer labels")
+    elif arr.dtype.kind not in "uib":
+        raise DatasetError(f"{path}: {what} has dtype {arr.dtype}, expected integer labels")
+    if arr.size and (arr.min() < low or arr.max() > high):
+        raise DatasetError(f"{path}: {what} ids span {arr.min():g}..{arr.max():g}, expected {low}..{high}")
+    return arr.astype(np.int32)
+
+
+def check_size(arr: np.ndarray, size: tuple[int, int], path: str | Path, what: str,
+               image: str | Path | None = None) -> None:
+    """Raise naming ``path`` (and ``image``, the file ``size`` came from) unless ``arr`` is ``size`` = (H, W)."""
     if tuple(arr.shape[:2]) != tuple(size):
+        of = f" ({image})" if image is not None else ""
         raise DatasetError(f"{path}: {what} is {arr.shape[0]}x{arr.shape[1]} (HxW), "
-                           f"the image is {size[0]}x{size[1]}")
+                           f"the image is {size[0]}x{size[1]}{of}")
 
 
 def number_lines(path: str | Path, sep: str | None = None,
@@ -116,24 +211,16 @@ def number_lines(path: str | Path, sep: str | None = None,
     checks the field count. Non-numeric fields or a wrong count raise
     :class:`DatasetError` naming ``file:line``. ``nan`` parses (callers count and skip it).
     """
-    path = require_file(path, "annotation file")
     allowed = None if columns is None else ({columns} if isinstance(columns, int) else set(columns))
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError as e:
-        raise DatasetError(f"{path}: not a text file ({e})") from None
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        fields = line.strip().split(sep) if sep else line.split()
-        fields = [f.strip() for f in fields]
-        if not line.strip():
-            continue
+    for lineno, line in text_lines(path, "annotation file"):
+        fields = [f.strip() for f in (line.split(sep) if sep else line.split())]
         if allowed is not None and len(fields) not in allowed:
             raise DatasetError(f"{path}:{lineno}: expected {' or '.join(map(str, sorted(allowed)))} "
-                               f"numbers, got {len(fields)}: {line.strip()!r}")
+                               f"numbers, got {len(fields)}: {line!r}")
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            raise DatasetError(f"{path}:{lineno}: non-numeric field in {line.strip()!r}") from None
+            raise DatasetError(f"{path}:{lineno}: non-numeric field in {line!r}") from None
         yield lineno, values
 
 
@@ -162,6 +249,18 @@ def read_rectangles(path: str | Path, skips=None) -> tuple[np.ndarray, list[int]
     return np.asarray(corners, np.float64).reshape(-1, 4, 2), starts
 
 
+def read_rectangle_grasps(path: str | Path, size: tuple[int, int], skips: SkipCounter | None) -> np.ndarray:
+    """Rectangle file -> ``[G, 5] float32`` grasps, each valid (:func:`~jaxtog.data.schema.clean_grasps`).
+
+    NaN rectangles and grasps that are invalid in an image of ``size`` = (H, W) are
+    skipped and counted in ``skips`` with their ``file:line``.
+    """
+    corners, starts = read_rectangles(path, skips)
+    with np.errstate(over="ignore", invalid="ignore"):       # huge corners: judged below
+        grasps = corners_to_grasp(corners)
+    return clean_grasps(grasps, size, skips, [f"{path}:{line}" for line in starts])
+
+
 class ItemReader:
     """Base of the list-of-items readers: length, indexing, subsets and skip reports.
 
@@ -174,7 +273,6 @@ class ItemReader:
     items: list
 
     def _init_counters(self) -> None:
-        from jaxtog.data.schema import SkipCounter
         self.skips, self.notes = SkipCounter(), SkipCounter()
         self._counted: set[int] = set()
 
@@ -197,7 +295,6 @@ class ItemReader:
                 f"{self.skips.report()}; notes: {self.notes.report()}")
 
     def __getitem__(self, index: int):
-        from jaxtog.data.schema import SkipCounter
         if not -len(self) <= index < len(self):
             raise IndexError(f"index {index} outside a {self.name} reader of {len(self)} items")
         index %= len(self)

@@ -18,8 +18,12 @@ this project's theta (``atan2(y1 - y0, x1 - x0)`` with y down). We therefore map
 rectangles end up identical to ours.) The test suite pins this: a grasp of theta = +30
 has its opening edge pointing down-right on screen.
 
-One object per image: one instance with the mask, box from the mask and all its grasps.
-Depth is read only when ``depth`` is "perfect" or "stereo" (scale with ``depth_scale``).
+One object per image: one instance with the mask, box from the mask and all its grasps
+(an empty mask gives no instance, counted as a skip). Grasp lines that are invalid by
+:func:`jaxtog.data.schema.grasp_faults` (NaN/inf in float32, opening or jaw <= 0, more
+than one image size outside the image) are skipped and counted with their file:line.
+Depth is read only when ``depth`` is "perfect" or "stereo" (scale with ``depth_scale``);
+NaN, inf, negative or absurd values become 0 = no reading, counted per pixel.
 """
 from __future__ import annotations
 
@@ -29,20 +33,21 @@ from pathlib import Path
 import numpy as np
 
 from jaxtog.data import io
-from jaxtog.data.schema import Sample, SkipCounter, masks_to_boxes, pad_grasps
+from jaxtog.data.schema import Sample, SkipCounter, clean_grasps, finish_sample, masks_to_boxes, pad_grasps
 from jaxtog.geometry import wrap_angle
 
 
-def read_grasps(path: str | Path, skips: SkipCounter | None = None) -> np.ndarray:
-    """``*_grasps.txt`` -> ``[G, 5] float32`` ``(x, y, w, h, theta)``; NaN lines counted."""
-    out = []
+def read_grasps(path: str | Path, size: tuple[int, int], skips: SkipCounter | None = None) -> np.ndarray:
+    """``*_grasps.txt`` -> ``[G, 5] float32`` ``(x, y, w, h, theta)`` valid in an image of ``size``.
+
+    Invalid lines (:func:`jaxtog.data.schema.clean_grasps`) are left out and counted in
+    ``skips`` with their ``file:line``.
+    """
+    rows, lines = [], []
     for lineno, (x, y, t, opening, jaw) in io.number_lines(path, sep=";", columns=5):
-        if not all(math.isfinite(v) for v in (x, y, t, opening, jaw)):
-            if skips is not None:
-                skips.skip("grasp line with NaN/inf", f"{path}:{lineno}")
-            continue
-        out.append((x, y, opening, jaw, wrap_angle(math.radians(t))))
-    return np.asarray(out, np.float32).reshape(-1, 5)
+        rows.append((x, y, opening, jaw, wrap_angle(math.radians(t)) if math.isfinite(t) else t))
+        lines.append(f"{path}:{lineno}")
+    return clean_grasps(np.asarray(rows, np.float64).reshape(-1, 5), size, skips, lines)
 
 
 def write_grasps(path: str | Path, grasps: np.ndarray) -> None:
@@ -67,6 +72,8 @@ class Jacquard(io.ItemReader):
         self.root = io.require_dir(root, "Jacquard root")
         if depth not in ("perfect", "stereo", None):
             raise ValueError(f"depth must be 'perfect', 'stereo' or None, got {depth!r}")
+        if not (math.isfinite(depth_scale) and depth_scale > 0):
+            raise ValueError(f"depth_scale must be a positive number, got {depth_scale!r}")
         self.items = sorted(self.root.rglob("*_RGB.png"))
         self.depth, self.depth_scale, self.max_grasps, self.seed = depth, depth_scale, max_grasps, seed
         self._init_counters()
@@ -78,19 +85,18 @@ class Jacquard(io.ItemReader):
         size = image.shape[:2]
         mask_file = Path(stem + "mask.png")
         mask = io.read_binary_mask(mask_file, threshold=1)
-        io.check_size(mask, size, mask_file, "mask")
+        io.check_size(mask, size, mask_file, "mask", rgb)
         depth = None
         if self.depth is not None:
             depth_file = Path(f"{stem}{self.depth}_depth.tiff")
-            depth = io.read_depth_float(depth_file, self.depth_scale)
-            io.check_size(depth, size, depth_file, "depth")
-        grasps = read_grasps(stem + "grasps.txt", skips)
+            depth = io.read_depth_float(depth_file, skips, self.depth_scale)
+            io.check_size(depth, size, depth_file, "depth", rgb)
+        grasps = read_grasps(stem + "grasps.txt", size, skips)
         g = self.max_grasps if self.max_grasps is not None else len(grasps)
         rng = np.random.default_rng([self.seed, index]) if self.max_grasps is not None else None
         padded, valid, dropped = pad_grasps([grasps], g, rng)
         if dropped:
-            skips.counts["grasps beyond max_grasps (subsampled)"] = dropped
-            skips.examples["grasps beyond max_grasps (subsampled)"] = str(rgb)
+            skips.skip("grasps beyond max_grasps (subsampled)", str(rgb), dropped)
         masks = mask[None]
         name = rgb.name[:-len("_RGB.png")]
         sample = Sample(image=image, depth=depth, masks=masks, boxes=masks_to_boxes(masks),
@@ -98,5 +104,4 @@ class Jacquard(io.ItemReader):
                         grasps=padded, grasp_valid=valid,
                         meta={"path": str(rgb), "name": name, "object_id": rgb.parent.name,
                               "dataset": "jacquard"})
-        sample.validate(str(rgb))
-        return sample
+        return finish_sample(sample, skips, str(rgb))

@@ -35,10 +35,13 @@ image name itself (so all of them are .png when the split lists .png names).
 
 Rectangle files: 4 lines of ``x y`` floats per grasp, Cornell corner order (p0->p1 an
 opening edge), converted with :func:`jaxtog.geometry.corners_to_grasp`. A rectangle with
-a NaN is skipped and counted; the rest of the file is still read. A grasp belongs to the
+a NaN, or a grasp that is invalid by :func:`jaxtog.data.schema.grasp_faults` (inf in
+float32, width or height <= 0, reaching more than one image size outside the image), is
+skipped and counted; the rest of the file is still read. A grasp belongs to the
 instance (of its class, for per-class files) whose mask contains its centre pixel; a
-grasp whose centre is in no such instance is skipped and counted. (The reference parser
-stops at the first NaN and assigns by bounding box.)
+grasp whose centre is in no such instance is skipped and counted, and so are the grasps
+in a per-class folder of a class that no instance of the image has.
+(The reference parser stops at the first NaN and assigns by bounding box.)
 
 :func:`write_ocid_image` (and :func:`write_class_names`) write exactly this layout, e.g.
 for synthetic scenes; the tests read what it writes back.
@@ -59,8 +62,7 @@ import numpy as np
 
 from jaxtog.data import io
 from jaxtog.data.io import DatasetError
-from jaxtog.data.schema import Sample, SkipCounter, masks_to_boxes, pad_grasps
-from jaxtog.geometry import corners_to_grasp
+from jaxtog.data.schema import Sample, SkipCounter, finish_sample, masks_to_boxes, pad_grasps
 
 OCID_CLASSES: tuple[str, ...] = (
     "background", "apple", "ball", "banana", "bell_pepper", "binder", "bowl", "cereal_box",
@@ -101,12 +103,8 @@ def object_wise_split(categories: Sequence[int] | None = None, held_out_fraction
 
 def read_split(path: str | Path) -> list[tuple[str, str]]:
     """``data_split`` file -> [(sequence, image name)]; bad lines raise naming file:line."""
-    path = io.require_file(path, "split file")
     items = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        line = line.strip()
-        if not line:
-            continue
+    for lineno, line in io.text_lines(path, "split file"):
         parts = [p.strip() for p in line.split(",")]
         if len(parts) != 2 or not parts[0] or not parts[1]:
             raise DatasetError(f"{path}:{lineno}: expected '<sequence>,<image name>', got {line!r}")
@@ -116,19 +114,17 @@ def read_split(path: str | Path) -> list[tuple[str, str]]:
 
 def read_labels(path: str | Path, class_names: Sequence[str]) -> list[int]:
     """``labels.txt`` -> class id per instance id - 1 (ids or names accepted)."""
-    path = io.require_file(path, "labels.txt")
-    lines = [(i, l.strip()) for i, l in enumerate(path.read_text().splitlines(), start=1) if l.strip()]
+    lines = io.text_lines(path, "labels.txt")
     if not lines:
         raise DatasetError(f"{path}: empty labels file")
     lineno, line = lines[0]
     ids = []
     for tok in (t.strip() for t in line.split(",")):
-        if tok.lstrip("-").isdigit():
-            cid = int(tok)
-        elif tok in class_names:
+        cid = io.parse_int(tok)
+        if cid is None:
+            if tok not in class_names:
+                raise DatasetError(f"{path}:{lineno}: {tok!r} is neither a class id nor a known class name")
             cid = class_names.index(tok)
-        else:
-            raise DatasetError(f"{path}:{lineno}: {tok!r} is neither a class id nor a known class name")
         if not 0 <= cid < len(class_names):
             raise DatasetError(f"{path}:{lineno}: class id {cid} outside 0..{len(class_names) - 1}")
         ids.append(cid)
@@ -136,8 +132,7 @@ def read_labels(path: str | Path, class_names: Sequence[str]) -> list[int]:
 
 
 def read_class_names(path: str | Path) -> tuple[str, ...]:
-    path = io.require_file(path, "class_names.txt")
-    names = tuple(l.strip() for l in path.read_text().splitlines() if l.strip())
+    names = tuple(line for _, line in io.text_lines(path, "class_names.txt"))
     if len(names) < 2:
         raise DatasetError(f"{path}: needs 'background' and at least one class, one per line")
     return names
@@ -228,7 +223,7 @@ class OCIDGrasp(io.ItemReader):
         semantic = None
         if p["semantic"].is_file():
             semantic = io.read_label_image(p["semantic"], "semantic mask")
-            io.check_size(semantic, inst.shape, p["semantic"], "semantic mask")
+            io.check_size(semantic, inst.shape, p["semantic"], "semantic mask", p["instances"])
         out = []
         for k in ids:
             from_sem = None
@@ -250,13 +245,13 @@ class OCIDGrasp(io.ItemReader):
             out.append(cid)
         return out
 
-    def _read_grasps(self, path: Path, skips: SkipCounter) -> np.ndarray:
-        corners, _ = io.read_rectangles(path, skips)
-        return corners_to_grasp(corners).astype(np.float32)
-
     def _assign(self, grasps: np.ndarray, inst: np.ndarray, candidates: dict[int, int],
                 where: str, skips: SkipCounter, per_instance: list[list[np.ndarray]]) -> None:
-        """Give each grasp to the candidate instance (id -> slot) containing its centre."""
+        """Give each grasp to the candidate instance (id -> slot) containing its centre.
+
+        ``grasps`` are clean (finite, within one image size of the image), so the centre
+        pixel is a small integer.
+        """
         h, w = inst.shape
         for g in grasps:
             col, row = int(math.floor(g[0])), int(math.floor(g[1]))
@@ -281,16 +276,21 @@ class OCIDGrasp(io.ItemReader):
                 if not f.is_file():
                     notes.skip("no per-class grasp file for a class in the image", str(f))
                     continue
-                self._assign(self._read_grasps(f, skips), inst, cands, str(f), skips, per_instance)
+                self._assign(io.read_rectangle_grasps(f, inst.shape, skips), inst, cands, str(f), skips,
+                             per_instance)
             for d in sorted(p["per_class"].iterdir()):
-                if d.is_dir() and d.name.isdigit() and int(d.name) not in by_class:
-                    notes.skip("per-class grasp folder for a class not in the image", str(d))
+                cid = io.parse_int(d.name)
+                f = d / p["annotations"].name
+                if d.is_dir() and cid is not None and cid not in by_class and f.is_file():
+                    unowned = io.read_rectangle_grasps(f, inst.shape, skips)
+                    if len(unowned):
+                        skips.skip("grasp of a class no instance of the image has", str(f), len(unowned))
         else:
             if self.grasp_source == "per_class":
                 notes.skip("Annotations_per_class/<stem> missing, used Annotations/<stem>.txt", str(p["per_class"]))
             f = p["annotations"]
-            self._assign(self._read_grasps(f, skips), inst, {k: s for s, k in enumerate(ids)}, str(f),
-                         skips, per_instance)
+            self._assign(io.read_rectangle_grasps(f, inst.shape, skips), inst, {k: s for s, k in enumerate(ids)},
+                         str(f), skips, per_instance)
         return per_instance
 
     # ------------------------------------------------------------------ items
@@ -309,14 +309,20 @@ class OCIDGrasp(io.ItemReader):
 
     def _load(self, index: int, skips: SkipCounter, notes: SkipCounter) -> Sample:
         p = self.paths(index)
-        image = io.read_rgb(p["rgb"])
+        seq, name = self.items[index]
+        try:
+            image = io.read_rgb(p["rgb"])
+        except io.MissingFileError as e:
+            if self.split_file is None:
+                raise
+            raise io.MissingFileError(f"{e} (entry '{seq},{name}' of {self.split_file})") from None
         size = image.shape[:2]
         depth = None
         if self.load_depth:
             depth = io.read_depth_mm(p["depth"])
-            io.check_size(depth, size, p["depth"], "depth")
+            io.check_size(depth, size, p["depth"], "depth", p["rgb"])
         inst = io.read_label_image(p["instances"], "instance mask")
-        io.check_size(inst, size, p["instances"], "instance mask")
+        io.check_size(inst, size, p["instances"], "instance mask", p["rgb"])
         ids = np.unique(inst)
         ids = ids[ids > 0]
         classes = self._instance_classes(p, ids, inst, (skips, notes))
@@ -330,9 +336,7 @@ class OCIDGrasp(io.ItemReader):
         rng = np.random.default_rng([self.seed, index]) if self.max_grasps is not None else None
         padded, valid, dropped = pad_grasps(grasps, g_max, rng)
         if dropped:
-            skips.counts["grasps beyond max_grasps (subsampled)"] = dropped
-            skips.examples["grasps beyond max_grasps (subsampled)"] = str(p["rgb"])
-        seq, name = self.items[index]
+            skips.skip("grasps beyond max_grasps (subsampled)", str(p["rgb"]), dropped)
         sample = Sample(
             image=image, depth=depth, masks=masks, boxes=masks_to_boxes(masks),
             category_ids=np.asarray(classes, np.int32),
@@ -341,8 +345,7 @@ class OCIDGrasp(io.ItemReader):
             meta={"path": str(p["rgb"]), "sequence": seq, "image_name": name, "image_id": index,
                   "instance_ids": ids.astype(np.int32), "dataset": "ocid"},
         )
-        sample.validate(str(p["rgb"]))
-        return sample
+        return finish_sample(sample, skips, str(p["rgb"]))
 
 
 # ---------------------------------------------------------------------- writing

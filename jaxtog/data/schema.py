@@ -3,6 +3,12 @@
 A reader turns one image of its dataset into a :class:`Sample`. Everything variable in
 length (instances, grasps per instance) is padded to a fixed maximum with a validity
 mask by :func:`pad_grasps` / :func:`pad_instances`, so batches have static shapes.
+
+What may reach a Sample is decided here, once, for every reader: :func:`clean_grasps`
+drops (and counts, naming file:line) grasps that are non-finite in float32, have a width
+or height <= 0, or reach more than :data:`FAR_OUTSIDE` image sizes beyond the image;
+:func:`finish_sample` drops (and counts) instances with an empty mask or a box that is
+empty, non-finite or that far out, then :meth:`Sample.validate` checks the whole contract.
 """
 from __future__ import annotations
 
@@ -10,6 +16,18 @@ import dataclasses
 from typing import Any, Sequence
 
 import numpy as np
+
+from jaxtog.geometry import grasp_to_corners
+
+# "Far outside the image": a coordinate more than FAR_OUTSIDE image sizes beyond its edge,
+# i.e. outside [-FAR * W, (1 + FAR) * W] x [-FAR * H, (1 + FAR) * H]. Real labels lie in
+# or just past the image; anything beyond is a corrupt number, not an annotation.
+FAR_OUTSIDE = 1.0
+SKIP_GRASP_NONFINITE = "grasp with NaN/inf (in float32)"
+SKIP_GRASP_SIZE = "grasp with width or height <= 0"
+SKIP_GRASP_FAR = "grasp reaching more than one image size outside the image"
+SKIP_EMPTY_INSTANCE = "instance with an empty mask or box, dropped"
+SKIP_FAR_INSTANCE = "instance box non-finite or more than one image size outside the image, dropped"
 
 
 @dataclasses.dataclass
@@ -54,7 +72,13 @@ class Sample:
         return int(self.image.shape[1])
 
     def validate(self, where: str = "") -> None:
-        """Raise ValueError naming ``where`` if shapes or dtypes disagree."""
+        """Raise ValueError naming ``where`` if shapes, dtypes or values break the contract.
+
+        Values: boxes finite, positive-sized and within :data:`FAR_OUTSIDE`; instance
+        masks non-empty; valid grasps pass :func:`grasp_faults`; depth finite and >= 0.
+        Readers clean their data first (:func:`clean_grasps`, :func:`finish_sample`,
+        ``io.clean_depth``), so this firing is a reader bug, not a data problem.
+        """
         tag = f"{where}: " if where else ""
         h, w = self.image.shape[:2]
         n = self.boxes.shape[0]
@@ -79,6 +103,94 @@ class Sample:
         for ok, msg in checks:
             if not ok:
                 raise ValueError(tag + msg)
+        faults = [f for f in box_faults(self.boxes, (h, w), self.masks) if f]
+        faults += [f for f in grasp_faults(self.grasps[self.grasp_valid], (h, w)) if f]
+        if self.depth is not None and not (np.isfinite(self.depth).all() and (self.depth >= 0).all()):
+            faults.append("depth has NaN/inf or negative values")
+        if faults:
+            raise ValueError(tag + f"{len(faults)} invalid values reached the sample, e.g. {faults[0]}")
+
+
+def _limits(size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """``(x_lo, y_lo, x_hi, y_hi)``: the image grown by FAR_OUTSIDE image sizes on each side."""
+    h, w = size
+    return -FAR_OUTSIDE * w, -FAR_OUTSIDE * h, (1 + FAR_OUTSIDE) * w, (1 + FAR_OUTSIDE) * h
+
+
+def grasp_faults(grasps: np.ndarray, size: tuple[int, int]) -> list[str | None]:
+    """Per grasp of ``[G, 5]`` ``(x, y, w, h, theta)``, the reason it is invalid, or None.
+
+    Values are judged as stored (float32: 1e39 is inf). Invalid: any NaN/inf, ``w <= 0``
+    or ``h <= 0``, a corner beyond the image grown by :data:`FAR_OUTSIDE` image sizes.
+    """
+    g = np.asarray(grasps, np.float32).reshape(-1, 5)
+    finite = np.isfinite(g).all(axis=1)
+    g64 = np.where(finite[:, None], g, 0).astype(np.float64)
+    sized = (g64[:, 2] > 0) & (g64[:, 3] > 0)
+    x_lo, y_lo, x_hi, y_hi = _limits(size)
+    c = grasp_to_corners(g64)                                           # [G, 4, 2]
+    near = ((c[..., 0] >= x_lo) & (c[..., 0] <= x_hi) & (c[..., 1] >= y_lo) & (c[..., 1] <= y_hi)).all(axis=1)
+    return [None if ok else SKIP_GRASP_NONFINITE if not f else SKIP_GRASP_SIZE if not s else SKIP_GRASP_FAR
+            for ok, f, s in zip(finite & sized & near, finite, sized)]
+
+
+def clean_grasps(grasps: np.ndarray, size: tuple[int, int], skips: SkipCounter | None,
+                 wheres: Sequence[str]) -> np.ndarray:
+    """``[G, 5]`` grasps -> ``[G', 5] float32`` without the invalid ones (:func:`grasp_faults`).
+
+    Each dropped grasp is counted in ``skips`` by reason, ``wheres[i]`` (e.g. ``file:line``)
+    its example. Call this before a grasp's centre is used (e.g. to index a mask).
+    """
+    g = np.asarray(grasps, np.float32).reshape(-1, 5)
+    faults = grasp_faults(g, size)
+    for fault, where in zip(faults, wheres):
+        if fault and skips is not None:
+            skips.skip(fault, where)
+    return g[np.array([f is None for f in faults], bool)] if len(g) else g
+
+
+def box_faults(boxes: np.ndarray, size: tuple[int, int], masks: np.ndarray | None = None) -> list[str | None]:
+    """Per ``(x1, y1, x2, y2)`` box (and its mask, if given), the reason it is invalid, or None.
+
+    Invalid: NaN/inf or beyond :data:`FAR_OUTSIDE` (:data:`SKIP_FAR_INSTANCE`), or zero or
+    negative width/height or an empty mask (:data:`SKIP_EMPTY_INSTANCE`).
+    """
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    x_lo, y_lo, x_hi, y_hi = _limits(size)
+    with np.errstate(invalid="ignore"):
+        near = (np.isfinite(b).all(axis=1) & (b[:, [0, 2]] >= x_lo).all(axis=1) & (b[:, [0, 2]] <= x_hi).all(axis=1)
+                & (b[:, [1, 3]] >= y_lo).all(axis=1) & (b[:, [1, 3]] <= y_hi).all(axis=1))
+        sized = (b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])
+    if masks is not None and len(b):
+        sized &= np.asarray(masks).reshape(len(b), -1).any(axis=1)
+    return [None if n and s else SKIP_FAR_INSTANCE if not n else SKIP_EMPTY_INSTANCE for n, s in zip(near, sized)]
+
+
+# Per-instance entries of Sample.meta that must follow when instances are dropped.
+PER_INSTANCE_META = ("instance_ids",)
+
+
+def finish_sample(sample: Sample, skips: SkipCounter | None, where: str) -> Sample:
+    """Drop (and count) the instances :func:`box_faults` rejects, then :meth:`Sample.validate`.
+
+    The one last step of every reader: nothing with an empty mask or box, a non-finite or
+    far-out box, reaches the caller. ``where`` names the image in the skip examples and in
+    a validation error.
+    """
+    faults = box_faults(sample.boxes, (sample.height, sample.width), sample.masks)
+    if any(faults):
+        keep = np.array([f is None for f in faults], bool)
+        for f in faults:
+            if f and skips is not None:
+                skips.skip(f, where)
+        sample = dataclasses.replace(
+            sample, boxes=sample.boxes[keep], category_ids=sample.category_ids[keep],
+            category_names=[n for n, k in zip(sample.category_names, keep) if k],
+            grasps=sample.grasps[keep], grasp_valid=sample.grasp_valid[keep],
+            masks=None if sample.masks is None else sample.masks[keep],
+            meta={k: (np.asarray(v)[keep] if k in PER_INSTANCE_META else v) for k, v in sample.meta.items()})
+    sample.validate(where)
+    return sample
 
 
 def pad_grasps(per_instance: Sequence[np.ndarray], max_grasps: int,
@@ -157,8 +269,9 @@ class SkipCounter:
         self.counts: dict[str, int] = {}
         self.examples: dict[str, str] = {}
 
-    def skip(self, reason: str, where: str) -> None:
-        self.counts[reason] = self.counts.get(reason, 0) + 1
+    def skip(self, reason: str, where: str, n: int = 1) -> None:
+        """Count ``n`` records left out for ``reason``; ``where`` is kept as its first example."""
+        self.counts[reason] = self.counts.get(reason, 0) + n
         self.examples.setdefault(reason, where)
 
     @property

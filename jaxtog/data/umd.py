@@ -14,6 +14,10 @@ Label ids: 0 background, 1 grasp, 2 cut, 3 scoop, 4 contain, 5 pound, 6 support,
 ``label.mat`` (an rgb without one is counted, not read). The object mask is
 ``gt_label > 0``; ``category_ids`` index :data:`UMD_CATEGORIES`. Other files
 (``label_rank.mat``, ``clutter/``) are ignored.
+
+A ``gt_label`` that is not a 2-D array of whole numbers 0-7 (NaN, fractions, complex,
+structs, cells, strings) raises :class:`DatasetError` naming the file; a frame whose
+``gt_label`` is all background has no instance (counted as a skip).
 """
 from __future__ import annotations
 
@@ -25,7 +29,7 @@ import numpy as np
 from jaxtog.affordances import NUM_AFFORDANCES, UMD_AFFORDANCES
 from jaxtog.data import io
 from jaxtog.data.io import DatasetError
-from jaxtog.data.schema import Sample, SkipCounter, masks_to_boxes
+from jaxtog.data.schema import Sample, SkipCounter, finish_sample, masks_to_boxes
 
 UMD_CATEGORIES: tuple[str, ...] = (
     "bowl", "cup", "hammer", "knife", "ladle", "mallet", "mug", "pot", "saw", "scissors",
@@ -34,7 +38,7 @@ UMD_CATEGORIES: tuple[str, ...] = (
 _OBJECT = re.compile(r"^(?P<category>[a-z]+)_(?P<nn>\d+)$")
 
 
-def read_label_mat(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarray:
+def read_label_mat(path: str | Path) -> np.ndarray:
     """``label.mat`` -> ``[H, W] int32`` affordance ids 0-7 from its ``gt_label``."""
     import scipy.io
     path = io.require_file(path, "label.mat")
@@ -48,23 +52,16 @@ def read_label_mat(path: str | Path, size: tuple[int, int] | None = None) -> np.
     label = np.asarray(mat["gt_label"])
     if label.ndim != 2:
         raise DatasetError(f"{path}: gt_label has shape {label.shape}, expected [H, W]")
-    if size is not None:
-        io.check_size(label, size, path, "gt_label")
-    if label.size and (label.min() < 0 or label.max() > len(UMD_AFFORDANCES)):
-        raise DatasetError(f"{path}: gt_label ids span {label.min()}..{label.max()}, expected 0..7")
-    return label.astype(np.int32)
+    return io.integer_labels(label, path, "gt_label", 0, len(UMD_AFFORDANCES))
 
 
 def read_umd_split(path: str | Path) -> dict[str, str]:
     """Split file -> {object or category name: "train" | "test"}; bad lines name file:line."""
-    path = io.require_file(path, "split file")
     out = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in io.text_lines(path, "split file"):
         f = line.split()
-        if not f:
-            continue
         if len(f) != 2 or f[0] not in ("1", "2"):
-            raise DatasetError(f"{path}:{lineno}: expected '<1|2> <name>', got {line.strip()!r}")
+            raise DatasetError(f"{path}:{lineno}: expected '<1|2> <name>', got {line!r}")
         out[f[1]] = "train" if f[0] == "1" else "test"
     return out
 
@@ -125,16 +122,15 @@ class UMD(io.ItemReader):
         stem = str(rgb)[:-len("rgb.jpg")]
         image = io.read_rgb(rgb)
         size = image.shape[:2]
-        label = read_label_mat(stem + "label.mat", size)
+        label = read_label_mat(stem + "label.mat")
+        io.check_size(label, size, stem + "label.mat", "gt_label", rgb)
         depth = None
         if self.load_depth:
             depth = io.read_depth_mm(stem + "depth.png")
-            io.check_size(depth, size, stem + "depth.png", "depth")
+            io.check_size(depth, size, stem + "depth.png", "depth", rgb)
         obj = rgb.parent.name
         category = _OBJECT.match(obj)["category"]
         masks = (label > 0)[None]
-        if not masks.any():
-            skips.skip("frame with an empty gt_label (empty box)", str(rgb))
         sample = Sample(image=image, depth=depth, masks=masks, boxes=masks_to_boxes(masks),
                         category_ids=np.array([UMD_CATEGORIES.index(category)], np.int32),
                         category_names=[category],
@@ -142,5 +138,4 @@ class UMD(io.ItemReader):
                         affordance_masks=label_to_affordance_masks(label),
                         meta={"path": str(rgb), "name": obj, "category": category,
                               "frame": rgb.name[len(obj) + 1:-len("_rgb.jpg")], "dataset": "umd"})
-        sample.validate(str(rgb))
-        return sample
+        return finish_sample(sample, skips, str(rgb))

@@ -15,6 +15,11 @@ Each object is one :class:`~jaxtog.data.schema.Sample` with one instance (the ob
 no grasps (``[1, 0, 5]``) and ``affordance_masks [14, H, W]`` over
 :data:`jaxtog.affordances.AFFORDANCES` (channels 0-6 from ``label_rank``, 7-13 False).
 
+UMD_i is a fixed benchmark, so a broken object is an error, not a skip (leaving one out
+would silently change the benchmark's pairs): a missing or unreadable file, an empty
+object mask, or a ``label_rank`` that is not ``[H, W, 7]`` whole numbers 0-255 raises
+:class:`DatasetError` naming the file.
+
 Which classes "have" an affordance decides the benchmark's pairs. Two sources:
 :data:`UMD_I_CLASS_AFFORDANCES` (the benchmark README's list) and
 :func:`class_affordances_from_labels` (what the label maps contain). They differ (see
@@ -71,26 +76,30 @@ def _dataset_dir(root: str | Path) -> Path:
 
 def _object_files(folder: Path) -> dict[str, Path]:
     files = {}
+    stems = {p.name[:-len(s)] for s in _SUFFIXES for p in folder.glob(f"*_{s}")}
     for suffix in _SUFFIXES:
         found = sorted(folder.glob(f"*_{suffix}"))
         if not found:
-            raise io.MissingFileError(f"{folder}: missing *_{suffix}")
+            # Name the file the object's other files imply (one frame per object).
+            expected = f" ({folder / (next(iter(stems)) + suffix)})" if len(stems) == 1 else ""
+            raise io.MissingFileError(f"{folder}: missing *_{suffix}{expected}")
         if len(found) > 1:
             raise DatasetError(f"{folder}: {len(found)} files match *_{suffix}, expected one")
         files[suffix] = found[0]
     return files
 
 
-def read_label_rank(path: str | Path, size: tuple[int, int]) -> np.ndarray:
-    """``label_rank.npy`` -> ``[7, H, W] bool`` (value == 1 per channel)."""
+def read_label_rank(path: str | Path, size: tuple[int, int], image: str | Path | None = None) -> np.ndarray:
+    """``label_rank.npy`` -> ``[7, H, W] bool`` (value == 1 per channel); ``image`` names the rgb in errors."""
     path = io.require_file(path, "label_rank array")
     try:
         rank = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(f"{path}: cannot read numpy array ({e})") from None
-    if rank.ndim != 3 or rank.shape[2] != len(UMD_AFFORDANCES):
-        raise DatasetError(f"{path}: label_rank has shape {rank.shape}, expected [H, W, 7]")
-    io.check_size(rank, size, path, "label_rank")
+    except Exception as e:                                   # a corrupt header raises many kinds
+        raise DatasetError(f"{path}: cannot read numpy array ({type(e).__name__}: {e})") from None
+    if not isinstance(rank, np.ndarray) or rank.ndim != 3 or rank.shape[2] != len(UMD_AFFORDANCES):
+        raise DatasetError(f"{path}: label_rank has shape {getattr(rank, 'shape', None)}, expected [H, W, 7]")
+    io.check_size(rank, size, path, "label_rank", image)
+    rank = io.integer_labels(rank, path, "label_rank", 0, 255)
     return np.moveaxis(rank == 1, -1, 0)
 
 
@@ -105,15 +114,17 @@ def load_umd_i_object(folder: str | Path, category_ids: dict[str, int] | None = 
     image = io.read_rgb(files["rgb.jpg"])
     size = image.shape[:2]
     mask = io.read_binary_mask(files["mask.jpg"], threshold=128)
-    io.check_size(mask, size, files["mask.jpg"], "mask")
+    io.check_size(mask, size, files["mask.jpg"], "mask", files["rgb.jpg"])
+    if not mask.any():
+        raise DatasetError(f"{files['mask.jpg']}: object mask is empty (no pixel >= 128)")
     depth = io.read_depth_mm(files["depth.png"])
-    io.check_size(depth, size, files["depth.png"], "depth")
-    umd = read_label_rank(files["label_rank.npy"], size)
+    io.check_size(depth, size, files["depth.png"], "depth", files["rgb.jpg"])
+    umd = read_label_rank(files["label_rank.npy"], size, files["rgb.jpg"])
     aff = np.zeros((NUM_AFFORDANCES, *size), bool)
     aff[:len(UMD_AFFORDANCES)] = umd
     masks = mask[None]
     cid = (category_ids or {}).get(category, -1)
-    return Sample(
+    sample = Sample(
         image=image, depth=depth, masks=masks, boxes=masks_to_boxes(masks),
         category_ids=np.array([cid], np.int32), category_names=[category],
         grasps=np.zeros((1, 0, 5), np.float32), grasp_valid=np.zeros((1, 0), bool),
@@ -121,6 +132,8 @@ def load_umd_i_object(folder: str | Path, category_ids: dict[str, int] | None = 
         meta={"name": folder.name, "category": category, "path": str(folder),
               "files": {k: str(v) for k, v in files.items()}},
     )
+    sample.validate(str(folder))
+    return sample
 
 
 def umd_i_categories(root: str | Path) -> list[str]:
@@ -140,10 +153,7 @@ def load_umd_i(root: str | Path) -> list[Sample]:
     folders = sorted(p for p in data.iterdir() if p.is_dir() and _FOLDER.match(p.name))
     categories = umd_i_categories(data)
     ids = {c: i for i, c in enumerate(categories)}
-    samples = [load_umd_i_object(f, ids) for f in folders]
-    for s in samples:
-        s.validate(s.meta["path"])
-    return samples
+    return [load_umd_i_object(f, ids) for f in folders]
 
 
 def class_affordances_from_labels(samples: list[Sample], min_pixels: int = 1,
