@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# Issue 15: the GSMR-CNN training recipe, A/B at equal steps, then the chosen recipe trained
+# on across back-to-back GPU calls (the workdirs in /tmp survive while the machine is warm).
+#
+#   bash eval/gpu/gsmr_recipe.sh ab [AB_STEPS] [SCENES] [TOTAL_STEPS]
+#       renders the training data (seed 0), a selection set (seed 2, 100 scenes) and a test
+#       set (seed 1, 200 scenes); trains `quick` image-wise with SGD (the paper's recipe) and
+#       with AdamW for AB_STEPS steps each, from the same init and data order (the same
+#       schedule as a TOTAL_STEPS run, so the winner continues it exactly), and evaluates
+#       both on the SELECTION set (never the test set) at score 0.05 and 0.9.
+#   bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
+#       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore), then
+#       Tables I/II on the TEST set at the protocol threshold (0.9) and at 0.05, and the
+#       simulated Table III (its grasps executed in MJX).
+# RECIPE is sgd or adamw. Evaluation JSONs and logs go to $OUT (or ./gpu_out).
+set -uo pipefail
+MODE=${1:-ab}
+OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl"; }
+t0=$(date +%s)
+stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
+TRAIN=/tmp/recipe_train; SEL=/tmp/recipe_sel; TEST=/tmp/recipe_test
+
+recipe_args() {   # the two recipes compared; everything else is the `quick` config
+  case $1 in
+    sgd)   echo "--set optim.name=sgd" ;;            # lr 0.02, momentum 0.9, wd 1e-4, clip 5 (paper)
+    adamw) echo "--set optim.name=adamw --set optim.lr=0.0002 --set optim.weight_decay=0.05" ;;
+  esac
+}
+
+evaluate() {   # WORKDIR DATA NAME THRESHOLD [MAX_IMAGES]
+  python -m eval.gsmr --workdir "$1" --split image --data "$2" --test-split all_0 --score-threshold "$4" \
+      ${5:+--max-images $5} --out "$OUT/$3" --no-progress 2>&1 | quiet | grep -E "^(box|mask) |Table|queries|model:" | head -12
+}
+
+if [ "$MODE" = ab ]; then
+  AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-5500}
+  python -m sim.make_dataset --out $TRAIN --scenes "$SCENES" --seed 0 --workers 16 --no-progress 2>&1 | quiet | tail -1
+  python -m sim.make_dataset --out $SEL --scenes 100 --seed 2 --workers 16 --no-progress 2>&1 | quiet | tail -1
+  python -m sim.make_dataset --out $TEST --scenes 200 --seed 1 --workers 16 --no-progress 2>&1 | quiet | tail -1
+  for D in $SEL $TEST; do   # every image of the separate-seed sets is evaluated
+    cat $D/data_split/training_0.txt $D/data_split/validation_0.txt > $D/data_split/all_0.txt
+  done
+  stamp data
+  # decay_at scaled so the schedule is exactly that of a TOTAL-step run (no decay inside AB)
+  DECAY=$(python -c "print(0.8 * $TOTAL / $AB)")
+  for R in sgd adamw; do
+    WD=/tmp/runs/recipe_$R
+    python -m train.gsmr --config quick --split image --data $TRAIN --workdir $WD --steps "$AB" \
+        $(recipe_args $R) --set optim.decay_at=$DECAY --set train.max_train_seconds=400 --no-progress \
+        2>&1 | quiet | tail -3
+    python - "$WD" <<'EOF'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1] + "/metrics.jsonl")]
+r = rows[-1]
+print(f"{sys.argv[1]}: step {r['step']}, loss {r['loss']:.4f}, {r.get('images_per_s', 0):.0f} img/s; "
+      "loss at steps " + ", ".join(f"{x['step']}: {x['loss']:.3f}" for x in rows[::max(len(rows) // 6, 1)]))
+EOF
+    stamp "trained $R"
+    evaluate $WD $SEL "sel_${R}_005" 0.05
+    evaluate $WD $SEL "sel_${R}_09" 0.9
+    stamp "evaluated $R"
+  done
+else
+  R=${2:?recipe}; MAXS=${3:-300}; TOTAL=${4:-5500}
+  WD=/tmp/runs/recipe_$R
+  python -m train.gsmr --config quick --split image --data $TRAIN --workdir $WD --steps "$TOTAL" \
+      $(recipe_args $R) --set train.max_train_seconds="$MAXS" --no-progress 2>&1 | quiet | tail -4
+  cp $WD/metrics.jsonl "$OUT/metrics_$R.jsonl"
+  stamp trained
+  evaluate $WD $TEST "test_${R}_09" 0.9
+  evaluate $WD $TEST "test_${R}_005" 0.05
+  stamp evaluated
+  python -m eval.sim_trials --grasps gsmr --workdir $WD --data $TEST --trials 400 --score-threshold 0.5 \
+      --cpu-procs 16 --cross-check 100 --out "$OUT/table3" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -30
+  stamp "table III"
+fi
