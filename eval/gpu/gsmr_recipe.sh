@@ -7,7 +7,7 @@
 #       set (seed 1, 200 scenes); trains `quick` image-wise with SGD (the paper's recipe) and
 #       with AdamW for AB_STEPS steps each, from the same init and data order (the same
 #       schedule as a TOTAL_STEPS run, so the winner continues it exactly), and evaluates
-#       both on the SELECTION set (never the test set) at score 0.05 and 0.9.
+#       both on the SELECTION set (never the test set) at score 0.05 (and 0.9 with AB_EVAL_09=1).
 #   bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
 #       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore), then
 #       Tables I/II on the TEST set at the protocol threshold (0.9) and at 0.05, and the
@@ -59,8 +59,8 @@ print(f"{sys.argv[1]}: step {r['step']}, loss {r['loss']:.4f}, {r.get('images_pe
       "loss at steps " + ", ".join(f"{x['step']}: {x['loss']:.3f}" for x in rows[::max(len(rows) // 6, 1)]))
 EOF
     stamp "trained $R"
-    evaluate $WD $SEL "sel_${R}_005" 0.05
-    evaluate $WD $SEL "sel_${R}_09" 0.9
+    evaluate $WD $SEL "sel_${R}_005" 0.05     # (0.9 too, when the call has time: AB_EVAL_09=1)
+    [ -n "${AB_EVAL_09:-}" ] && evaluate $WD $SEL "sel_${R}_09" 0.9
     stamp "evaluated $R"
   done
 else
