@@ -117,11 +117,18 @@ def default_database() -> Path | None:
     return None
 
 
-def affcorrs_config(extractor, preset: str, overrides: Sequence[str] = ()):
-    """AffCorrs settings for ``extractor``: ``tuned`` = :mod:`eval.umd_i`'s preset for it
-    (tuned on UMD_i), ``paper`` = AffCorrs' own; ``overrides`` as ``eval.umd_i --set``."""
+def affcorrs_setup(extractor: str, preset: str, overrides: Sequence[str] = (), matcher: str | None = None):
+    """``(extractor, AffCorrsConfig)`` as :mod:`eval.umd_i` builds them: ``preset`` one of
+    its presets (``synthetic_tuned``: tuned on synthetic crops by ``eval.tune_affcorrs``;
+    ``affcorrs``: the paper's), ``overrides`` as its ``--set`` items; the ``backbone``
+    extractor reads the matcher's workdir."""
     from eval import umd_i
-    return umd_i.build_config(extractor.name, preset, extractor.size, umd_i.parse_overrides(list(overrides)))
+    from jaxtog.models.extractors import make_extractor
+    kw = dict(umd_i.preset_extractor_args(extractor, preset))
+    if extractor == "backbone":
+        kw["workdir"] = matcher
+    ext = make_extractor(extractor, **kw)
+    return ext, umd_i.build_config(extractor, preset, ext.size, list(overrides))
 
 
 def add_model_args(ap: argparse.ArgumentParser) -> None:
@@ -130,7 +137,8 @@ def add_model_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--matcher", required=True, help="object matcher workdir (train.matcher)")
     ap.add_argument("--grasp-detector", required=True, help="oriented grasp detector workdir (train.grasp_detector)")
     ap.add_argument("--extractor", default="classical", help="AffCorrs extractor (classical | backbone | dino_vits8)")
-    ap.add_argument("--affcorrs-preset", default="tuned", choices=("tuned", "paper"))
+    ap.add_argument("--affcorrs-preset", default="synthetic_tuned",
+                    help="eval.umd_i preset: synthetic_tuned (default) | affcorrs (the paper's) | tuned (on UMD_i)")
     ap.add_argument("--affcorrs-set", action="append", default=[], metavar="KEY=VALUE",
                     help="AffCorrsConfig override (as eval.umd_i --set)")
     ap.add_argument("--segment-threshold", type=float, default=None, help="default 0.9 (OS-TOG)")
@@ -142,13 +150,11 @@ def add_model_args(ap: argparse.ArgumentParser) -> None:
 
 def build_ostog(args: argparse.Namespace, database):
     """An :class:`~jaxtog.ostog.OSTOG` from :func:`add_model_args`' options."""
-    from jaxtog.models.extractors import make_extractor
     from jaxtog.ostog import GRASP_THRESHOLD, OSTOG, SEGMENT_THRESHOLD
-    kw = {"workdir": args.matcher} if args.extractor == "backbone" else {}
-    extractor = make_extractor(args.extractor, **kw)
+    extractor, config = affcorrs_setup(args.extractor, args.affcorrs_preset, args.affcorrs_set, args.matcher)
     return OSTOG.from_workdirs(
         segmenter=args.segmenter, matcher=args.matcher, grasp_detector=args.grasp_detector, database=database,
-        extractor=extractor, affcorrs_config=affcorrs_config(extractor, args.affcorrs_preset, args.affcorrs_set),
+        extractor=extractor, affcorrs_config=config,
         segment_threshold=SEGMENT_THRESHOLD if args.segment_threshold is None else args.segment_threshold,
         grasp_threshold=GRASP_THRESHOLD if args.grasp_threshold is None else args.grasp_threshold,
         max_match_distance=args.max_match_distance, max_segments=args.max_segments)
@@ -178,12 +184,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DatabaseError, io.DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    ostog = build_ostog(args, db)
+    from jaxtog.ostog import check_question
     try:
-        ostog.check_question(args.object, args.task)
+        check_question(db, args.object, args.task)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    ostog = build_ostog(args, db)
     res = ostog.predict(image, args.object, args.task)
     print(res.summary())
     print(f"wrote {viz.save_image(args.out, draw_result(image, res))}")

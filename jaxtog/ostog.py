@@ -300,19 +300,8 @@ class OSTOG:
 
     # ------------------------------------------------------------------ names
     def check_question(self, object_name: str, task_name: str) -> None:
-        """ValueError naming the known objects / tasks for an unknown name, or the
-        object's affordances when the task needs one it lacks."""
-        db = self.database
-        src = f"{db.path}: " if db.path else ""
-        if object_name not in db.objects:
-            raise ValueError(f"{src}unknown object {object_name!r}; known objects: {', '.join(db.objects) or '(none)'}")
-        if task_name not in db.tasks:
-            raise ValueError(f"{src}unknown task {task_name!r}; known tasks: {', '.join(db.tasks) or '(none)'}")
-        if not task_applies(db, object_name, task_name):
-            c = db.tasks[task_name].constraint
-            have = ", ".join(db.objects[object_name].affordances) or "none"
-            raise ValueError(f"{src}task {task_name!r} needs affordance {c.affordance!r}, which object "
-                             f"{object_name!r} lacks (it has: {have})")
+        """:func:`check_question` on this pipeline's database."""
+        check_question(self.database, object_name, task_name)
 
     # ------------------------------------------------------------------ scene
     def analyse(self, image: np.ndarray) -> SceneAnalysis:
@@ -484,6 +473,21 @@ class OSTOG:
         return [self.reason(scene, o, t) for o, t in questions]
 
 
+def check_question(db: Database, object_name: str, task_name: str) -> None:
+    """ValueError naming the known objects / tasks for an unknown name, or the object's
+    affordances when the task needs one it lacks (:func:`jaxtog.database.task_applies`)."""
+    src = f"{db.path}: " if db.path else ""
+    if object_name not in db.objects:
+        raise ValueError(f"{src}unknown object {object_name!r}; known objects: {', '.join(db.objects) or '(none)'}")
+    if task_name not in db.tasks:
+        raise ValueError(f"{src}unknown task {task_name!r}; known tasks: {', '.join(db.tasks) or '(none)'}")
+    if not task_applies(db, object_name, task_name):
+        c = db.tasks[task_name].constraint
+        have = ", ".join(db.objects[object_name].affordances) or "none"
+        raise ValueError(f"{src}task {task_name!r} needs affordance {c.affordance!r}, which object "
+                         f"{object_name!r} lacks (it has: {have})")
+
+
 def _timed(fn: Callable, *args) -> tuple[Any, float]:
     """``(fn(*args) ready on the device, milliseconds)``."""
     t0 = time.perf_counter()
@@ -491,5 +495,5 @@ def _timed(fn: Callable, *args) -> tuple[Any, float]:
     return out, (time.perf_counter() - t0) * 1e3
 
 
-__all__ = ["OSTOG", "OSTOGResult", "SceneAnalysis", "Segments", "GraspCandidates", "PartTransfer",
+__all__ = ["OSTOG", "OSTOGResult", "check_question", "SceneAnalysis", "Segments", "GraspCandidates", "PartTransfer",
            "into_segment", "ROTATIONS", "STATUSES", "SEGMENT_THRESHOLD", "GRASP_THRESHOLD"]

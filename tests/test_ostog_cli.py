@@ -1,0 +1,97 @@
+"""``python -m eval.ostog`` end to end on a rendered synthetic scene.
+
+The three sub-models are tiny and UNTRAINED (random weights in real training workdirs:
+config.json + an orbax checkpoint; the segmenter's mask logits set to fill each box): what is tested is that the whole path runs, reads the
+dataset's own database, answers with a stated outcome and draws the six panels, not that
+the answer is right (the reasoning is tested with fakes in tests/test_ostog.py).
+"""
+import dataclasses
+import json
+import os
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from test_ostog_models import model_section, random_variables, write_workdir
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def scene_and_models(tmp_path_factory):
+    from sim import make_dataset as md
+    try:
+        from sim.render import SceneRenderer
+        SceneRenderer(64, 48).close()
+    except Exception as e:  # no EGL/OSMesa here
+        pytest.skip(f"no offscreen OpenGL (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): {e}")
+    root = tmp_path_factory.mktemp("ostog_cli")
+    data = root / "data"
+    md.generate(data, md.DatasetConfig(scenes=1, seed=3, views=("top",), max_objects=4, width=320, height=240,
+                                       instances=2), workers=1, progress=False)
+    from jaxtog.models.embedder import Embedder
+    from jaxtog.models.detector import init_detector_variables
+    from jaxtog.models.grasp_rcnn import GraspRCNN, tiny_grasp_rcnn_config
+    from jaxtog.models.mask_rcnn import MaskRCNN, tiny_mask_rcnn_config
+    wds = {}
+    # threshold 0 so that the random models still hand segments and candidates on
+    for name, cfg, cls in (("segmenter", tiny_mask_rcnn_config(detection_score_threshold=0.0, max_detections=8),
+                            MaskRCNN),
+                           ("grasp", tiny_grasp_rcnn_config(detection_score_threshold=0.0, max_detections=16),
+                            GraspRCNN)):
+        shapes = jax.eval_shape(lambda k, m=cls(cfg): init_detector_variables(m, k), jax.random.PRNGKey(0))
+        rng = np.random.default_rng(1)
+        variables = jax.tree.map(lambda s: rng.normal(0, 0.05, s.shape).astype(s.dtype), shapes)
+        if name == "segmenter":   # a random mask head leaves masks empty: make them fill their boxes
+            logits = variables["params"]["mask_head"]["logits"]
+            logits["kernel"] = np.zeros_like(logits["kernel"])
+            logits["bias"] = np.array([0.0, 3.0], np.float32)
+        wds[name] = write_workdir(root / name, {"model": model_section(cfg)}, variables)
+    emb = Embedder(trunk="resnet_tiny", embed_dim=16)
+    variables = random_variables(emb, np.zeros((1, 64, 64, 3), np.uint8))
+    wds["matcher"] = write_workdir(root / "matcher", {"model": {"trunk": "resnet_tiny", "embed_dim": 16,
+                                                                "norm": "group", "dtype": "float32"},
+                                                      "data": {"segment_size": 64}}, variables)
+    image = next((data / "scenes").glob("*/rgb/*.png"))
+    return data, image, wds, root
+
+
+def _args(data, image, wds, out, obj, task, *extra):
+    return ["--image", str(image), "--object", obj, "--task", task,
+            "--database", str(data / "reference" / "database.json"), "--out", str(out),
+            "--segmenter", wds["segmenter"], "--matcher", wds["matcher"], "--grasp-detector", wds["grasp"], *extra]
+
+
+def test_eval_ostog_runs_and_draws_six_panels(scene_and_models, capsys):
+    from eval import ostog
+    from jaxtog.ostog import STATUSES
+    data, image, wds, root = scene_and_models
+    seq = image.parent.parent
+    names = (data / "class_names.txt").read_text().split()
+    obj = names[int((seq / "labels.txt").read_text().split(",")[0])]
+    out, js = root / "ostog.png", root / "ostog.json"
+    rc = ostog.main(_args(data, image, wds, out, obj, "handover", "--segment-threshold", "0",
+                          "--grasp-threshold", "0", "--json", str(js),
+                          "--affcorrs-set", "kmeans_iters=20", "--affcorrs-set", "k_target=16"))
+    assert rc == 0
+    text = capsys.readouterr().out
+    res = json.loads(js.read_text())
+    assert res["status"] in STATUSES and f"object '{obj}', task 'handover'" in text
+    assert res["segments"] and res["candidates"]          # threshold 0: the random models give some
+    assert {"segment", "magnify", "embed", "grasps", "match", "total"} <= set(res["timings_ms"])
+    pic = cv2.imread(str(out))
+    # 3 x 2 panels of the 320 x 240 scene, 4 px gaps
+    assert pic.shape == (2 * 240 + 3 * 4, 3 * 320 + 4 * 4, 3)
+
+
+def test_eval_ostog_bad_names_exit_2_listing_the_known(scene_and_models, capsys):
+    from eval import ostog
+    data, image, wds, root = scene_and_models
+    assert ostog.main(_args(data, image, wds, root / "x.png", "spaceship", "handover")) == 2
+    err = capsys.readouterr().err
+    assert "unknown object 'spaceship'" in err and "hammer" in err and "mug" in err
+    assert ostog.main(_args(data, image, wds, root / "x.png", "mug", "juggling")) == 2
+    assert "known tasks: transport, handover" in capsys.readouterr().err
+    assert not (root / "x.png").exists()
