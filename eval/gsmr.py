@@ -5,14 +5,16 @@
     python -m eval.gsmr --workdir runs/gsmr_image --split image
     python -m eval.gsmr --workdir runs/gsmr_object --split object --data /data/OCID_grasp
 
-Protocol (GSMR-CNN's ``evaluate_dataset``, see ``/work/shared/REFERENCE.md``):
+Protocol (that of ``evaluate_dataset`` in GSMR-CNN's public code,
+valerija-h/grasping_siamese_mask_rcnn):
 
 * test images: the split's validation images (``data_split/validation_0.txt``;
   object-wise ``objectwise_validation_0.txt`` where the dataset has it, as synthetic
-  datasets do: scenes made of held-out categories only, none of them trained on);
-* categories: image-wise every category but GSMR-CNN's ignored OCID classes (5, 7, 11,
-  12, 16, 17; none for non-OCID class lists), object-wise only the held-out ones
-  (the dataset's ``objectwise_categories.json``, else
+  datasets do: scenes made of held-out categories only, none of them trained on;
+  :func:`jaxtog.splits.resolve_split_file`);
+* categories (:func:`jaxtog.splits.evaluation_categories`): image-wise every category but
+  GSMR-CNN's ignored OCID classes (5, 7, 11, 12, 16, 17; none for non-OCID class lists),
+  object-wise only the held-out ones (the dataset's ``objectwise_categories.json``, else
   :func:`jaxtog.data.ocid.object_wise_split`; the training split's complement);
 * one query per (test image, category present): the target is the category's largest
   instance cut from the same scene with its mask (:func:`jaxtog.data.targets.cut_target`,
@@ -29,6 +31,9 @@ Protocol (GSMR-CNN's ``evaluate_dataset``, see ``/work/shared/REFERENCE.md``):
 Queries stream through :meth:`jaxtog.predict.GSMRPredictor.dispatch` in fixed-size
 batches (the device works on batch k while the host reads images and encodes batch
 k - 1); masks travel bit-packed and are kept as RLE, so memory stays small.
+
+A missing or broken workdir file, dataset folder or split file is one line naming it
+(``error: ...``) and exit status 2.
 """
 from __future__ import annotations
 
@@ -46,10 +51,14 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from jaxtog.data.ocid import GSMR_IGNORED_CLASSES, OCID_CLASSES, OCIDGrasp, object_wise_split
+from jaxtog import workdir as workdirs
+from jaxtog.configs import ConfigError
+from jaxtog.data.io import DatasetError
+from jaxtog.data.ocid import OCIDGrasp
 from jaxtog.data.schema import Sample, SkipCounter
+from jaxtog.splits import check_root, evaluation_categories, resolve_split_file
 from jaxtog.data.targets import cut_target
-from jaxtog.metrics.coco import GA_NAMES, STAT_NAMES, coco_evaluate
+from jaxtog.metrics.coco import GA_NAMES, coco_evaluate
 
 PROTOCOL_SCORE_THRESHOLD = {"image": 0.9, "object": 0.7}
 SKIP_MISSING_GRASPS = "category has an instance without grasps (GSMR-CNN skips it)"
@@ -119,37 +128,6 @@ class Query:
         g = len(self.gt_boxes)
         return CompactEntry({"boxes": self.gt_boxes, "category_ids": np.full(g, self.category, np.int64),
                              "grasps": self.gt_grasps, "grasp_valid": self.gt_grasp_valid}, self.gt_masks)
-
-
-def evaluation_categories(class_names: Sequence[str], split: str,
-                          root: str | Path | None = None) -> tuple[int, ...]:
-    """Category ids evaluated for ``split`` "image" or "object" (see the module doc).
-
-    Object-wise, a dataset that lists its held-out categories in
-    ``root/data_split/objectwise_categories.json`` (``held_out_ids``, as
-    :mod:`sim.make_dataset` writes) is taken at its word; otherwise GSMR-CNN's rule
-    (:func:`jaxtog.data.ocid.object_wise_split`, 30 %, seed 10) picks them."""
-    ocid = tuple(class_names) == OCID_CLASSES
-    ignore = GSMR_IGNORED_CLASSES if ocid else ()
-    cats = [c for c in range(1, len(class_names)) if c not in ignore]
-    if split == "image":
-        return tuple(cats)
-    if split != "object":
-        raise ValueError(f"split must be 'image' or 'object', got {split!r}")
-    listed = Path(root) / "data_split" / "objectwise_categories.json" if root is not None else None
-    if listed is not None and listed.is_file():
-        try:
-            held = json.loads(listed.read_text())["held_out_ids"]
-            held = tuple(sorted(int(c) for c in held))
-        except (ValueError, KeyError, TypeError) as e:
-            raise ValueError(f"{listed}: expected a JSON object with 'held_out_ids' (a list of "
-                             f"class ids): {e}") from None
-        bad = [c for c in held if not 0 < c < len(class_names)]
-        if bad or not held:
-            raise ValueError(f"{listed}: held_out_ids {list(held)} must be non-empty class ids in "
-                             f"1..{len(class_names) - 1}")
-        return held
-    return object_wise_split(cats, ignore=())[1]
 
 
 def make_queries(sample: Sample, index: int, categories: Iterable[int], target_size: int,
@@ -348,36 +326,19 @@ def _section(cfg: Mapping[str, Any], name: str) -> Mapping[str, Any]:
 
 
 def resolve_data_root(arg: str | None, cfg: Mapping[str, Any]) -> Path:
-    """``--data``, else the training config's ``dataset.root``, else the synthetic default."""
+    """``--data``, else the training config's ``dataset.root``, else the synthetic default;
+    checked to be an OCID-layout folder."""
     if arg:
-        return Path(arg)
+        return check_root(arg, "--data")
     root = _section(cfg, "dataset").get("root")
     if isinstance(root, str) and root:
-        return Path(root)
+        return check_root(root, "the workdir config's dataset.root")
     try:
         from sim.default_data import default_dataset
     except ImportError as e:
-        raise SystemExit(f"no --data given, the workdir config names no dataset.root, and the "
-                         f"synthetic default is unavailable ({e})") from None
+        raise DatasetError(f"no --data given, the workdir config names no dataset.root, and the "
+                           f"synthetic default is unavailable ({e})") from None
     return Path(default_dataset())
-
-
-def resolve_split_file(root: Path, name: str | None, split: str = "image") -> str:
-    """The test split file: ``name`` if given; object-wise ``objectwise_validation_0``
-    where the dataset has one (synthetic: scenes of held-out categories only); else
-    ``validation_0`` or the first ``validation*.txt``."""
-    split_dir = root / "data_split"
-    if name:
-        return name
-    prefer = (["objectwise_validation_0"] if split == "object" else []) + ["validation_0"]
-    for p in prefer:
-        if (split_dir / f"{p}.txt").is_file():
-            return p
-    found = sorted(p.stem for p in split_dir.glob("validation*.txt")) if split_dir.is_dir() else []
-    if found:
-        return found[0]
-    have = sorted(p.name for p in split_dir.glob("*.txt")) if split_dir.is_dir() else []
-    raise SystemExit(f"{split_dir}: no validation split file (have {have or 'nothing'}); pass --test-split")
 
 
 # ----------------------------------------------------------------------- entry point
@@ -388,11 +349,11 @@ def evaluate(predictor: Any, reader: Any, split: str, *, max_images: int | None 
     categories = evaluation_categories(reader.class_names, split, getattr(reader, "root", None))
     indices = list(range(len(reader)))[:max_images] if max_images else list(range(len(reader)))
     if not indices:
-        raise SystemExit(f"{getattr(reader, 'split_file', 'the test split')}: no images to evaluate")
+        raise DatasetError(f"{getattr(reader, 'split_file', 'the test split')}: no images to evaluate")
     run = run_evaluation(predictor, reader, indices, categories, batch_size, workers, num_examples,
                          background, progress)
     if not run.ground_truth:
-        raise SystemExit(f"no evaluation query: {run.skips.report()}")
+        raise DatasetError(f"no evaluation query: {run.skips.report()}")
     results = coco_evaluate(run.ground_truth, run.detections)
     n_q = len(run.ground_truth)
     summary = {
@@ -413,7 +374,7 @@ def evaluate(predictor: Any, reader: Any, split: str, *, max_images: int | None 
     return summary, run
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m eval.gsmr", description=__doc__.split("\n\n")[0])
     ap.add_argument("--workdir", required=True, help="training workdir (config.json + checkpoints/)")
     ap.add_argument("--split", required=True, choices=("image", "object"))
@@ -429,12 +390,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1), help="image-reading threads")
     ap.add_argument("--examples", type=int, default=6, help="test scenes drawn in the PNG")
     ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    from jaxtog.predict import GSMRPredictor, read_workdir_config
-    cfg = read_workdir_config(args.workdir)
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Evaluate ``args.workdir``; writes the JSON and PNG, prints the tables, returns the summary."""
+    from jaxtog.predict import GSMRPredictor
+    cfg = workdirs.read_config(args.workdir)
     root = resolve_data_root(args.data, cfg)
-    split_name = resolve_split_file(root, args.test_split, args.split)
+    split_name = resolve_split_file(root, args.test_split, "validation", args.split)
     reader = OCIDGrasp(root, split_name, load_depth=False)
     trained = _section(cfg, "dataset").get("split")
     if trained and trained != args.split:
@@ -466,5 +430,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     return summary
 
 
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        run(args)
+    except (ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -8,12 +8,13 @@ The scene and target may have any size (the predictor resizes and pads them the 
 training data was, and maps the answers back). The target should show the object alone,
 ideally cut out on a plain background, as the training targets were. Prints one line per
 detection (score, box, grasp in scene pixels) and writes the picture; ``--json`` also
-writes the numbers.
+writes the numbers. A missing or unreadable file is one line naming it, exit status 2.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -91,7 +92,7 @@ def time_latency(predictor: Any, scene: np.ndarray, target: np.ndarray, runs: in
             "runs": runs, "device": str(jax.devices()[0].device_kind)}
 
 
-def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m eval.predict", description=__doc__.split("\n\n")[0])
     ap.add_argument("--workdir", required=True, help="training workdir (config.json + checkpoints/)")
     ap.add_argument("--scene", required=True, help="scene image (png/jpg)")
@@ -102,8 +103,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     ap.add_argument("--score-threshold", type=float, help="default: the model config's")
     ap.add_argument("--time", type=int, default=0, metavar="N",
                     help="then time N more batch-1 predictions and print the median latency")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
+
+def run(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Predict, print, draw (and write the JSON); returns the detection records."""
     from jaxtog import viz
     from jaxtog.data.io import read_rgb
     from jaxtog.predict import GSMRPredictor, trim
@@ -134,5 +138,18 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     return records
 
 
+def main(argv: Sequence[str] | None = None) -> int:
+    from jaxtog import workdir as workdirs
+    from jaxtog.configs import ConfigError
+    from jaxtog.data.io import DatasetError
+    args = parse_args(argv)
+    try:
+        run(args)
+    except (ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

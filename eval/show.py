@@ -75,7 +75,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-grasps", type=int, default=20, help="grasps drawn per instance")
     args = ap.parse_args(argv)
-    reader = open_reader(args.path, args.format, args.split)
+    from jaxtog.data.io import DatasetError
+    try:
+        reader = open_reader(args.path, args.format, args.split)
+    except (DatasetError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if len(reader) == 0:
         print(f"{args.path}: no samples for format {args.format}", file=sys.stderr)
         return 1

@@ -14,14 +14,15 @@ API:
   ``open_sections`` (whose keys a dataclass checks later). The value must be of the kind
   the key holds now: a number for a number (an integer for an integer), a bool for a
   bool, a string for a string, a list/tuple for a sequence, a dict for a section; a key
-  that holds None takes anything. Errors are ValueError naming the key and both values.
+  that holds None takes anything. Errors are :class:`ConfigError` (a ValueError) naming
+  the key and both values.
 * :func:`apply_overrides` ``(config, items, open_sections=())``: each in turn.
 * :func:`override_dataclass` ``(obj, items, sections=())``: the same on a (frozen)
   dataclass, ``field=value`` or ``section.field=value`` for a nested dataclass field
   named in ``sections``; returns the new object.
 * :func:`load_config_file` ``(name, config_dir, prefix, names) -> dict``: ``name`` one of
   ``names`` (the file ``config_dir/<prefix><name>.py``) or a path to a ``.py`` file that
-  defines ``get_config() -> dict``. ValueError names the file or the known names.
+  defines ``get_config() -> dict``. ConfigError names the file or the known names.
 """
 from __future__ import annotations
 
@@ -29,7 +30,11 @@ import ast
 import dataclasses
 import importlib.util
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
+
+
+class ConfigError(ValueError):
+    """A bad config value, override or config file; the message names the key or file."""
 
 
 def parse_override(item: str) -> tuple[tuple[str, ...], Any]:
@@ -37,7 +42,7 @@ def parse_override(item: str) -> tuple[tuple[str, ...], Any]:
     key, sep, raw = item.partition("=")
     parts = tuple(p.strip() for p in key.strip().split("."))
     if not sep or not all(parts):
-        raise ValueError(f"--set expects section.key=value, got {item!r}")
+        raise ConfigError(f"--set expects section.key=value, got {item!r}")
     try:
         value = ast.literal_eval(raw.strip())
     except (ValueError, SyntaxError, MemoryError, RecursionError):
@@ -65,31 +70,37 @@ def _kind_error(current: Any, value: Any) -> str | None:
     return None
 
 
-def apply_override(config: dict[str, Any], item: str, open_sections: Sequence[str] = ()) -> None:
-    """Set ``"section.key=value"`` in the nested dict ``config`` (module doc)."""
+def apply_override(config: dict[str, Any], item: str, open_sections: Sequence[str] = (),
+                   defaults: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    """Set ``"section.key=value"`` in the nested dict ``config`` (module doc).
+
+    ``defaults[section][key]``: the value a key of an open section stands for when the
+    config does not list it (e.g. a dataclass field's default), so its kind is checked too."""
     parts, value = parse_override(item)
     key = ".".join(parts)
     node = config
     for i, p in enumerate(parts[:-1]):
         if not isinstance(node.get(p), dict):
             where = ".".join(parts[:i]) or "the config"
-            raise ValueError(f"--set {item!r}: {p!r} is not a section of {where} (have {sorted(node)})")
+            raise ConfigError(f"--set {item!r}: {p!r} is not a section of {where} (have {sorted(node)})")
         node = node[p]
     last = parts[-1]
     if last not in node:
-        if parts[0] in open_sections:
-            node[last] = value
-            return
-        raise ValueError(f"--set {item!r}: unknown key {last!r}; known: {sorted(node)}")
-    want = _kind_error(node[last], value)
+        if parts[0] not in open_sections:
+            raise ConfigError(f"--set {item!r}: unknown key {last!r}; known: {sorted(node)}")
+        current = (defaults or {}).get(parts[0], {}).get(last) if len(parts) == 2 else None
+    else:
+        current = node[last]
+    want = _kind_error(current, value)
     if want is not None:
-        raise ValueError(f"--set {item!r}: {key} must be {want} (now {node[last]!r}), got {value!r}")
-    node[last] = float(value) if isinstance(node[last], float) else value
+        raise ConfigError(f"--set {item!r}: {key} must be {want} (now {current!r}), got {value!r}")
+    node[last] = float(value) if isinstance(current, float) else value
 
 
-def apply_overrides(config: dict[str, Any], items: Sequence[str], open_sections: Sequence[str] = ()) -> None:
+def apply_overrides(config: dict[str, Any], items: Sequence[str], open_sections: Sequence[str] = (),
+                    defaults: Mapping[str, Mapping[str, Any]] | None = None) -> None:
     for item in items:
-        apply_override(config, item, open_sections)
+        apply_override(config, item, open_sections, defaults)
 
 
 def override_dataclass(obj: Any, items: Sequence[str], sections: Sequence[str] = ()) -> Any:
@@ -97,16 +108,16 @@ def override_dataclass(obj: Any, items: Sequence[str], sections: Sequence[str] =
     for item in items:
         parts, value = parse_override(item)
         if len(parts) > 2 or (len(parts) == 2 and parts[0] not in sections):
-            raise ValueError(f"--set {item!r}: use FIELD=VALUE" + "".join(f" or {s}.FIELD=VALUE" for s in sections))
+            raise ConfigError(f"--set {item!r}: use FIELD=VALUE" + "".join(f" or {s}.FIELD=VALUE" for s in sections))
         head = parts[0] if len(parts) == 2 else None
         sub = getattr(obj, head) if head else obj
         name = parts[-1]
         fields = {f.name for f in dataclasses.fields(sub)}
         if name not in fields:
-            raise ValueError(f"--set {item!r}: {type(sub).__name__} has no field {name!r}; known: {sorted(fields)}")
+            raise ConfigError(f"--set {item!r}: {type(sub).__name__} has no field {name!r}; known: {sorted(fields)}")
         want = _kind_error(getattr(sub, name), value)
         if want is not None:
-            raise ValueError(f"--set {item!r}: {'.'.join(parts)} must be {want} (now {getattr(sub, name)!r}), "
+            raise ConfigError(f"--set {item!r}: {'.'.join(parts)} must be {want} (now {getattr(sub, name)!r}), "
                              f"got {value!r}")
         current = getattr(sub, name)
         if isinstance(current, tuple) and isinstance(value, list):
@@ -122,13 +133,13 @@ def load_config_file(name: str, config_dir: str | Path, prefix: str, names: Sequ
     """The dict of ``get_config()`` in ``config_dir/<prefix><name>.py`` or in file ``name``."""
     path = Path(config_dir) / f"{prefix}{name}.py" if name in names else Path(name)
     if not path.is_file() or path.suffix != ".py":
-        raise ValueError(f"--config {name!r}: neither one of {tuple(names)} nor a .py config file")
+        raise ConfigError(f"--config {name!r}: neither one of {tuple(names)} nor a .py config file")
     spec = importlib.util.spec_from_file_location(f"_config_{prefix}{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     if not callable(getattr(module, "get_config", None)):
-        raise ValueError(f"{path}: defines no get_config()")
+        raise ConfigError(f"{path}: defines no get_config()")
     config = module.get_config()
     if not isinstance(config, dict):
-        raise ValueError(f"{path}: get_config() returned {type(config).__name__}, not a dict")
+        raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not a dict")
     return config

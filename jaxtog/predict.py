@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtog.configs import ConfigError
 from jaxtog.data.pipeline import fit_to_size
 from jaxtog.data.schema import Sample
 from jaxtog.data.targets import MEAN_PIXEL, square_resize
@@ -183,22 +184,22 @@ def model_config_from(config: Mapping[str, Any], where: str = "config") -> Any:
     """The :class:`~jaxtog.models.gsmr.GSMRConfig` of a training config dict.
 
     Reads the ``model`` section (GSMRConfig fields); JSON lists become tuples. Unknown
-    fields are an error naming them."""
+    fields are an error naming them (:class:`jaxtog.configs.ConfigError`, a ValueError)."""
     import dataclasses
     from jaxtog.models.gsmr import GSMRConfig
     section = config.get("model")
     if not isinstance(section, Mapping):
-        raise ValueError(f"{where}: needs a 'model' section of GSMRConfig fields, got "
+        raise ConfigError(f"{where}: needs a 'model' section of GSMRConfig fields, got "
                          f"{type(section).__name__ if section is not None else 'none'}")
     fields = {f.name for f in dataclasses.fields(GSMRConfig)}
     unknown = sorted(set(section) - fields)
     if unknown:
-        raise ValueError(f"{where}: unknown model settings {unknown}; GSMRConfig has {sorted(fields)}")
+        raise ConfigError(f"{where}: unknown model settings {unknown}; GSMRConfig has {sorted(fields)}")
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items()}
     try:
         return GSMRConfig(**kw)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: model section: {e}") from None
+        raise ConfigError(f"{where}: model section: {e}") from None
 
 
 # ----------------------------------------------------------------------- predictor

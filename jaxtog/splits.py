@@ -34,6 +34,7 @@ import json
 from pathlib import Path
 from typing import Sequence
 
+from jaxtog.configs import ConfigError
 from jaxtog.data.io import DatasetError
 from jaxtog.data.ocid import GSMR_IGNORED_CLASSES, OCID_CLASSES, object_wise_split
 
@@ -57,7 +58,7 @@ def resolve_split_file(root: str | Path, name: str | None, role: str, split: str
     if role not in ROLES:
         raise ValueError(f"role must be one of {ROLES}, got {role!r}")
     if split not in SPLITS:
-        raise ValueError(f"split must be 'image' or 'object', got {split!r}")
+        raise ConfigError(f"split must be 'image' or 'object', got {split!r}")
     split_dir = check_root(root, "dataset") / "data_split"
     if name:
         stem = Path(name).stem if Path(name).suffix == ".txt" else name
@@ -125,7 +126,7 @@ def evaluation_categories(class_names: Sequence[str], split: str,
     if split == "image":
         return tuple(cats)
     if split != "object":
-        raise ValueError(f"split must be 'image' or 'object', got {split!r}")
+        raise ConfigError(f"split must be 'image' or 'object', got {split!r}")
     listed = read_objectwise_categories(root) if root is not None else None
     if listed is not None:
         held = listed.held_out_ids
@@ -147,5 +148,5 @@ def training_categories(class_names: Sequence[str], split: str,
         held = set(evaluation_categories(class_names, "object", root))
         cats = tuple(c for c in cats if c not in held)
     elif split != "image":
-        raise ValueError(f"split must be 'image' or 'object', got {split!r}")
+        raise ConfigError(f"split must be 'image' or 'object', got {split!r}")
     return cats

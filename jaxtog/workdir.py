@@ -11,7 +11,10 @@ The one place that reads and writes a workdir; :mod:`train.loop` writes it,
 
 API:
 
-* :func:`read_config` ``(workdir) -> dict``: FileNotFoundError / ValueError naming the file.
+Errors name the file: FileNotFoundError when it is missing, :class:`WorkdirError` (a
+ValueError) when it cannot be used.
+
+* :func:`read_config` ``(workdir) -> dict``.
 * :func:`write_config` ``(workdir, config) -> Path``: atomic (a kill leaves the old file or
   the new one, never half of one).
 * :func:`config_differences` ``(old, new) -> [dotted keys]``.
@@ -53,6 +56,11 @@ UNREADABLE_DIR = "checkpoints_unreadable"
 METRICS_NAME = "metrics.jsonl"
 
 
+class WorkdirError(ValueError):
+    """A workdir file that cannot be used (broken config.json, no readable checkpoint);
+    the message names it."""
+
+
 def _warn(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
@@ -70,11 +78,11 @@ def read_config(workdir: str | Path) -> dict[str, Any]:
     try:
         config = json.loads(path.read_text())
     except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+        raise WorkdirError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+        raise WorkdirError(f"{path}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
     if not isinstance(config, dict):
-        raise ValueError(f"{path}: expected a JSON object, got {type(config).__name__}")
+        raise WorkdirError(f"{path}: expected a JSON object, got {type(config).__name__}")
     return config
 
 
@@ -181,7 +189,7 @@ def restore_checkpoint(workdir: str | Path, target: Any = None, step: int | None
         ``WORKDIR/checkpoints_unreadable/`` (only once an older step has restored, so a
         config change that no step fits moves nothing).
     Raises:
-      FileNotFoundError: no checkpoint (or not ``step``); ValueError: none readable.
+      FileNotFoundError: no checkpoint (or not ``step``); WorkdirError: none readable.
     """
     import orbax.checkpoint as ocp
     root = checkpoint_dir(workdir)
@@ -214,7 +222,7 @@ def restore_checkpoint(workdir: str | Path, target: Any = None, step: int | None
                      f"{', '.join(str(f) for f, _ in failed)} in {root} unreadable "
                      f"({failed[0][1]}); using step {s}{moved}")
             return tree, s
-        raise ValueError(f"{root}: no readable checkpoint: "
+        raise WorkdirError(f"{root}: no readable checkpoint: "
                          + "; ".join(f"step {f}: {r}" for f, r in failed))
     finally:
         if own:
@@ -226,7 +234,7 @@ def restore_variables(workdir: str | Path, step: int | None = None) -> tuple[dic
     every array on this process's first device."""
     tree, step = restore_checkpoint(workdir, step=step)
     if "params" not in tree:
-        raise ValueError(f"{checkpoint_dir(workdir) / str(step)}: checkpoint has no 'params' "
+        raise WorkdirError(f"{checkpoint_dir(workdir) / str(step)}: checkpoint has no 'params' "
                          f"(keys {sorted(tree)})")
     variables = {"params": tree["params"], **dict(tree.get("extra") or {})}
     return jax.tree.map(jnp.asarray, variables), step

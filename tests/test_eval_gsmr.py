@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from eval import gsmr as ev
+from jaxtog import splits
 from jaxtog.data.ocid import OCIDGrasp, write_class_names, write_ocid_image
 from jaxtog.data.schema import SkipCounter
 from jaxtog.models.gsmr import GSMRConfig
@@ -90,8 +91,8 @@ def predictor(theta=0.0, threshold=0.9):
 
 def test_queries_follow_the_protocol(dataset):
     reader = OCIDGrasp(dataset, "validation_0", load_depth=False)
-    assert ev.evaluation_categories(reader.class_names, "image") == (1, 2, 3)
-    held_out = ev.evaluation_categories(reader.class_names, "object")
+    assert splits.evaluation_categories(reader.class_names, "image") == (1, 2, 3)
+    held_out = splits.evaluation_categories(reader.class_names, "object")
     assert len(held_out) == 1 and held_out[0] in (1, 2, 3)
     skips = SkipCounter()
     qs = [q for i in range(len(reader)) for q in ev.make_queries(reader[i], i, (1, 2, 3), 32, "mean", skips)]
@@ -129,18 +130,24 @@ def test_object_wise_categories_and_split_file_from_the_dataset(tmp_path):
     d.mkdir()
     for name in ("training_0", "validation_0", "objectwise_validation_0"):
         (d / f"{name}.txt").write_text("")
-    assert ev.resolve_split_file(tmp_path, None, "object") == "objectwise_validation_0"
-    assert ev.resolve_split_file(tmp_path, None, "image") == "validation_0"
-    assert ev.resolve_split_file(tmp_path, "mine", "image") == "mine"
+    assert splits.resolve_split_file(tmp_path, None, "validation", "object") == "objectwise_validation_0"
+    assert splits.resolve_split_file(tmp_path, None, "validation", "image") == "validation_0"
+    (d / "mine.txt").write_text("")
+    assert splits.resolve_split_file(tmp_path, "mine", "validation", "image") == "mine"
+    with pytest.raises(ValueError, match="no split file 'theirs'"):
+        splits.resolve_split_file(tmp_path, "theirs", "validation", "image")
     (d / "objectwise_categories.json").write_text(json.dumps({"held_out_ids": [3, 1]}))
-    assert ev.evaluation_categories(NAMES, "object", tmp_path) == (1, 3)
+    assert splits.evaluation_categories(NAMES, "object", tmp_path) == (1, 3)
     (d / "objectwise_categories.json").write_text(json.dumps({"held_out_ids": [7]}))
     with pytest.raises(ValueError, match="objectwise_categories.json"):
-        ev.evaluation_categories(NAMES, "object", tmp_path)
+        splits.evaluation_categories(NAMES, "object", tmp_path)
+    (d / "objectwise_categories.json").write_text("{broken")
+    with pytest.raises(ValueError, match="objectwise_categories.json: not valid JSON"):
+        splits.evaluation_categories(NAMES, "object", tmp_path)
     # OCID: GSMR-CNN's ignored classes never count; its published held-out set.
     from jaxtog.data.ocid import OCID_CLASSES
-    assert 5 not in ev.evaluation_categories(OCID_CLASSES, "image")
-    assert ev.evaluation_categories(OCID_CLASSES, "object") == (2, 3, 8, 10, 19, 20, 21, 26)
+    assert 5 not in splits.evaluation_categories(OCID_CLASSES, "image")
+    assert splits.evaluation_categories(OCID_CLASSES, "object") == (2, 3, 8, 10, 19, 20, 21, 26)
 
 
 def test_table_formatting():
@@ -168,15 +175,16 @@ def test_cli_writes_json_png_and_prints_tables(dataset, tmp_path, monkeypatch, c
         return p
 
     monkeypatch.setattr(GSMRPredictor, "from_workdir", classmethod(fake_from_workdir))
-    summary = ev.main(["--workdir", str(workdir), "--split", "object", "--batch-size", "2",
-                       "--no-progress", "--examples", "3"])
+    rc = ev.main(["--workdir", str(workdir), "--split", "object", "--batch-size", "2",
+                  "--no-progress", "--examples", "3"])
+    assert rc == 0
     out = capsys.readouterr().out
     assert "NOT inflated" in out and "Table I" in out and "Table II" in out
     assert "object-wise split" in out and "step 123" in out
     saved = json.loads((workdir / "eval" / "gsmr_object.json").read_text())
     assert saved["score_threshold"] == pytest.approx(0.7) and saved["split"] == "object"
     assert saved["bbox"]["AP"] == pytest.approx(1.0) and saved["segm"]["GA"] == pytest.approx(1.0)
-    assert saved["num_queries"] == summary["num_queries"] >= 1
+    assert saved["num_queries"] >= 1
     assert (workdir / "eval" / "gsmr_object_predictions.png").stat().st_size > 1000
 
 
@@ -193,9 +201,11 @@ def test_predict_cli_on_own_images(dataset, tmp_path, monkeypatch, capsys):
         return p
 
     monkeypatch.setattr(GSMRPredictor, "from_workdir", classmethod(fake_from_workdir))
-    records = ep.main(["--workdir", str(tmp_path), "--scene", str(scene_path), "--target",
-                       str(tmp_path / "t.png"), "--out", str(tmp_path / "p.png"), "--json", str(tmp_path / "p.json"),
-                       "--time", "2"])
+    rc = ep.main(["--workdir", str(tmp_path), "--scene", str(scene_path), "--target",
+                  str(tmp_path / "t.png"), "--out", str(tmp_path / "p.png"), "--json", str(tmp_path / "p.json"),
+                  "--time", "2"])
+    assert rc == 0
+    records = json.loads((tmp_path / "p.json").read_text())["detections"]
     assert len(records) == 1
     np.testing.assert_allclose(records[0]["box"], [6, 4, 22, 30])          # SCENES[1] blue, input pixels
     assert records[0]["mask_area"] == 16 * 26
@@ -225,8 +235,8 @@ def test_cli_end_to_end_with_a_real_tiny_checkpoint(dataset, tmp_path, capsys):
     cfg = {"model": model, "dataset": {"root": str(dataset), "split": "image"},
            "data": {"target_background": "mean"}}
     (workdir / "config.json").write_text(json.dumps(cfg))
-    ev.main(["--workdir", str(workdir), "--split", "image", "--batch-size", "1", "--score-threshold", "0",
-             "--no-progress", "--out", str(tmp_path / "out")])
+    assert ev.main(["--workdir", str(workdir), "--split", "image", "--batch-size", "1", "--score-threshold", "0",
+                    "--no-progress", "--out", str(tmp_path / "out")]) == 0
     saved = json.loads((tmp_path / "out" / "gsmr_image.json").read_text())
     assert saved["step"] == 3 and saved["num_queries"] == 5 and saved["score_threshold"] == 0.0
     for key in ("bbox", "segm"):

@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval import matcher as em
+from jaxtog import matcher_protocol as em
 from jaxtog.data.segments import SegmentSet
 from train import matcher as tm
 
@@ -160,8 +160,10 @@ def test_config_overrides():
     assert c["loss"]["semi_hard"] is True and c["loss"]["anchors"] == "references"
     with pytest.raises(ValueError, match="unknown key 'bogus'"):
         tm.apply_override(c, "loss.bogus=1")
-    with pytest.raises(ValueError, match="not a config section"):
+    with pytest.raises(ValueError, match="'margin' is not a section of loss"):
         tm.apply_override(c, "loss.margin.x=1")
+    with pytest.raises(ValueError, match=r"loss.margin must be a number \(now 0.2\), got 'abc'"):
+        tm.apply_override(c, "loss.margin=abc")
 
 
 @pytest.mark.skipif(not (UMD_I / "dataset").is_dir(), reason=f"UMD_i not found at {UMD_I.resolve()}")

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxtog.configs import ConfigError
+from jaxtog.data.io import DatasetError
 from train import gsmr
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -50,12 +52,15 @@ def test_flags_and_overrides(tmp_path):
     assert cfg["dataset"]["split"] == "object" and cfg["dataset"]["root"] == str(tmp_path)
     assert cfg["optim"]["lr"] == 0.5 and gsmr.model_config(cfg).fc_dim == 64
     assert gsmr.example_config(cfg, gsmr.model_config(cfg)).augment.flip_lr == 0.25
-    with pytest.raises(SystemExit, match="unknown key 'lrr'"):
+    with pytest.raises(ConfigError, match="unknown key 'lrr'"):
         gsmr.apply_override(cfg, "optim.lrr=1")
-    with pytest.raises(SystemExit, match="key=value"):
+    with pytest.raises(ConfigError, match="key=value"):
         gsmr.apply_override(cfg, "optim.lr")
-    with pytest.raises(SystemExit, match="neither one of"):
+    with pytest.raises(ConfigError, match="neither one of"):
         gsmr.load_config("nope")
+    # a model key the config does not list is checked against GSMRConfig's default
+    with pytest.raises(ConfigError, match="model.detection_score_threshold must be a number"):
+        gsmr.apply_override(cfg, "model.detection_score_threshold=abc")
     own = tmp_path / "mine.py"
     own.write_text("from train.configs import gsmr_tiny\n"
                    "def get_config():\n    c = gsmr_tiny.get_config(); c['train']['steps'] = 3; return c\n")
@@ -96,8 +101,13 @@ def test_training_data_image_and_object_wise(tmp_path):
     (tmp_path / "data_split" / "objectwise_training_0.txt").write_text("seq0,img0.png\n")
     assert gsmr.resolve_train_split(tmp_path, None, "object") == "objectwise_training_0"
     assert gsmr.resolve_train_split(tmp_path, None, "image") == "training_0"
-    with pytest.raises(SystemExit, match="no single training split"):
+    with pytest.raises(DatasetError, match="nowhere: no such folder"):
         gsmr.resolve_train_split(tmp_path / "nowhere", None)
+    (tmp_path / "data_split" / "training_0.txt").unlink()
+    (tmp_path / "data_split" / "training_1.txt").write_text("")
+    (tmp_path / "data_split" / "training_2.txt").write_text("")
+    with pytest.raises(DatasetError, match="no single training split file .several: training_1, training_2"):
+        gsmr.resolve_train_split(tmp_path, None, "image")
 
 
 # --------------------------------------------------------------------------- acceptance

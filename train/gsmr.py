@@ -10,21 +10,25 @@ Data: ``--data DIR`` reads any OCID-grasp layout (real OCID-grasp or a synthetic
 with :class:`jaxtog.data.ocid.OCIDGrasp`; without it, ``sim.default_data.default_dataset()``
 (the embedded synthetic default, made on first use). Training images come from the
 ``data_split`` training file (``training_0``; object-wise ``objectwise_training_0`` where it
-exists; or the only ``training*.txt``). Categories follow
-:func:`eval.gsmr.evaluation_categories`: image-wise every evaluated category, object-wise
-only those NOT held out (the held-out ones are what ``eval.gsmr --split object`` tests).
+exists; or the only ``training*.txt``: :func:`jaxtog.splits.resolve_split_file`). Categories
+are :func:`jaxtog.splits.training_categories`: image-wise every evaluated category,
+object-wise only those NOT held out (the held-out ones are what ``eval.gsmr --split
+object`` tests).
 
 Rerunning with the same ``--workdir`` resumes (same step, same data order);
 ``--init-from WORKDIR`` starts from another run's parameters (fine-tuning, e.g. synthetic
 -> real OCID). Metrics go to ``WORKDIR/metrics.jsonl``; the config to
 ``WORKDIR/config.json`` (its ``model`` section is what :class:`jaxtog.predict.GSMRPredictor`
 rebuilds the model from).
+
+A bad flag, ``--set`` item, config, dataset folder or workdir file ends the run with one
+line naming it (``error: ...``) and exit status 2; a non-finite loss with status 1.
 """
 from __future__ import annotations
 
 import argparse
 import copy
-import importlib.util
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -32,43 +36,49 @@ from typing import Any, Mapping, Sequence
 import jax
 import numpy as np
 
+from jaxtog import configs, splits
+from jaxtog import workdir as workdirs
+from jaxtog.data.io import DatasetError
 from jaxtog.data.pipeline import ExampleConfig, GSMRBatches, model_inputs
 from jaxtog.data.targets import TargetIndex
+from jaxtog.predict import model_config_from
 from train import loop
 
 CONFIG_NAMES = ("paper", "quick", "tiny")
 CONFIG_DIR = Path(__file__).parent / "configs"
+# What a command-line user can get wrong; main() prints these as one line and exits 2.
+USER_ERRORS = (configs.ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError)
 
 
 # ============================================================================ config
 def load_config(name: str) -> dict[str, Any]:
     """``paper`` | ``quick`` | ``tiny`` (``train/configs/gsmr_<name>.py``) or a path to a
-    ``.py`` file defining ``get_config() -> dict``."""
-    path = CONFIG_DIR / f"gsmr_{name}.py" if name in CONFIG_NAMES else Path(name)
-    if not path.is_file():
-        raise SystemExit(f"--config {name!r}: neither one of {CONFIG_NAMES} nor a config file")
-    spec = importlib.util.spec_from_file_location(f"_gsmr_config_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-        raise SystemExit(f"{path}: defines no get_config()")
-    return module.get_config()
+    ``.py`` file defining ``get_config() -> dict`` (:func:`jaxtog.configs.load_config_file`)."""
+    return configs.load_config_file(name, CONFIG_DIR, "gsmr_", CONFIG_NAMES)
+
+
+def _model_defaults() -> dict[str, Any]:
+    from jaxtog.models.gsmr import GSMRConfig
+    return {f.name: f.default for f in dataclasses.fields(GSMRConfig)
+            if f.default is not dataclasses.MISSING}
 
 
 def apply_override(config: dict[str, Any], item: str) -> None:
-    """``"section.key=value"`` into ``config`` (:func:`train.loop.apply_override`; model keys
-    are checked by GSMRConfig); a bad item exits with the reason."""
-    try:
-        loop.apply_override(config, item, open_sections=("model",))
-    except ValueError as e:
-        raise SystemExit(str(e)) from None
+    """``"section.key=value"`` into ``config`` (:func:`jaxtog.configs.apply_override`); model
+    keys the config does not list are checked against GSMRConfig's defaults, then by
+    GSMRConfig itself. Raises ConfigError naming the key."""
+    configs.apply_override(config, item, open_sections=("model",), defaults={"model": _model_defaults()})
 
 
 def model_config(config: Mapping[str, Any]):
     """The :class:`~jaxtog.models.gsmr.GSMRConfig` of ``config["model"]`` (the same
     reading as the predictor's, so training and inference agree)."""
-    from jaxtog.predict import model_config_from
-    return model_config_from(config, "config")
+    try:
+        return model_config_from(config, "config")
+    except configs.ConfigError:
+        raise
+    except ValueError as e:
+        raise configs.ConfigError(str(e)) from None
 
 
 def example_config(config: Mapping[str, Any], mcfg) -> ExampleConfig:
@@ -76,54 +86,35 @@ def example_config(config: Mapping[str, Any], mcfg) -> ExampleConfig:
     data = dict(config.get("data", {}))
     for k in ("image_size", "target_size"):
         if k in data and tuple(np.atleast_1d(data[k])) != tuple(np.atleast_1d(getattr(mcfg, k))):
-            raise SystemExit(f"config data.{k}={data[k]} disagrees with model.{k}={getattr(mcfg, k)}; "
-                             f"set model.{k} only")
+            raise configs.ConfigError(f"config data.{k}={data[k]} disagrees with model.{k}={getattr(mcfg, k)}; "
+                                      f"set model.{k} only")
         data.pop(k, None)
-    return ExampleConfig.from_dict({**data, "image_size": mcfg.image_size, "target_size": mcfg.target_size})
+    try:
+        return ExampleConfig.from_dict({**data, "image_size": mcfg.image_size, "target_size": mcfg.target_size})
+    except (TypeError, ValueError) as e:
+        raise configs.ConfigError(f"config data section: {e}") from None
 
 
 # ============================================================================ data
 def data_root(config: Mapping[str, Any]) -> Path:
+    """``dataset.root`` (``--data``), checked to be an OCID-layout folder, else the
+    synthetic default dataset (made on first use)."""
     root = config["dataset"].get("root")
     if root:
-        return Path(root)
+        return splits.check_root(root, "--data")
     try:
         from sim.default_data import default_dataset
     except ImportError as e:
-        raise SystemExit(f"no --data given and the synthetic default is unavailable ({e})") from None
+        raise DatasetError(f"no --data given and the synthetic default is unavailable ({e})") from None
     return Path(default_dataset())
 
 
 def resolve_train_split(root: Path, name: str | None, split: str = "image") -> str:
-    """The training split file: ``name`` if given; object-wise ``objectwise_training_0``
-    where the dataset has one (synthetic: scenes of training categories only); else
-    ``training_0`` or the only ``training*.txt`` (mirrors eval.gsmr.resolve_split_file)."""
-    split_dir = root / "data_split"
-    if name:
-        return name
-    prefer = (["objectwise_training_0"] if split == "object" else []) + ["training_0"]
-    for p in prefer:
-        if (split_dir / f"{p}.txt").is_file():
-            return p
-    found = sorted(p.stem for p in split_dir.glob("training*.txt")) if split_dir.is_dir() else []
-    if len(found) == 1:
-        return found[0]
-    have = sorted(p.name for p in split_dir.glob("*.txt")) if split_dir.is_dir() else []
-    raise SystemExit(f"{split_dir}: no single training split file (have {have or 'nothing'}); "
-                     "pass --set dataset.train_split=NAME")
+    """The training split file (:func:`jaxtog.splits.resolve_split_file`)."""
+    return splits.resolve_split_file(root, name, "training", split)
 
 
-def training_categories(class_names: Sequence[str], split: str, root: Path | None = None) -> tuple[int, ...]:
-    """Categories to train on: eval.gsmr's image-wise set, minus the held-out ones for
-    ``split == "object"`` (the same held-out set eval.gsmr tests on)."""
-    from eval.gsmr import evaluation_categories
-    if split not in ("image", "object"):
-        raise SystemExit(f"--split must be 'image' or 'object', got {split!r}")
-    cats = evaluation_categories(class_names, "image", root)
-    if split == "object":
-        held = set(evaluation_categories(class_names, "object", root))
-        cats = tuple(c for c in cats if c not in held)
-    return cats
+training_categories = splits.training_categories
 
 
 def training_reader(root: Path, split: str, train_split: str | None):
@@ -135,7 +126,7 @@ def training_reader(root: Path, split: str, train_split: str | None):
     cats = training_categories(probe.class_names, split, root)
     reader = OCIDGrasp(root, name, classes=cats, load_depth=False)
     if len(reader) == 0:
-        raise SystemExit(f"{reader.split_file}: no training images")
+        raise DatasetError(f"{reader.split_file}: no training images")
     return reader, cats
 
 
@@ -160,6 +151,9 @@ def train(config: Mapping[str, Any], workdir: str | Path, init_from: str | Path 
           progress: bool = True, hooks=()) -> loop.TrainResult:
     """Train GSMR-CNN with ``config`` in ``workdir`` (resuming if it holds checkpoints)."""
     config = copy.deepcopy(dict(config))
+    loop.check_train_config(config)
+    if workdirs.config_path(workdir).exists():          # a broken one fails before the data is read
+        workdirs.read_config(workdir)
     mcfg = model_config(config)
     ecfg = example_config(config, mcfg)
     root = data_root(config)
@@ -229,7 +223,12 @@ def build_config(args) -> tuple[dict[str, Any], str, bool]:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     loop.maybe_initialize_distributed()       # before anything asks JAX for its backend
-    config, name, demo = build_config(args)
+    try:
+        config, name, demo = build_config(args)
+        loop.check_train_config(config)
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     split = config["dataset"].get("split", "image")
     workdir = Path(args.workdir or f"runs/gsmr_{'demo' if demo else Path(name).stem}_{split}")
     if demo:
@@ -242,9 +241,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except loop.NonFiniteLoss as e:
         print(f"\nERROR: {e}", file=sys.stderr)
         return 1
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     m = res.last_metrics
-    print(f"finished: step {res.step} ({res.status}); loss {m.get('loss', float('nan')):.4f}; "
-          f"{res.images_per_s:.1f} images/s; workdir {workdir}")
+    loss = f"loss {m['loss']:.4f}" if "loss" in m else "no loss logged"
+    print(f"finished: step {res.step} ({res.status}); {loss}; {res.images_per_s:.1f} images/s; workdir {workdir}")
     print(f"evaluate:  python -m eval.gsmr --workdir {workdir} --split {split}"
           + (f" --data {config['dataset']['root']}" if config['dataset'].get('root') else ""))
     if demo:

@@ -21,7 +21,7 @@ exactly where the last checkpoint left off. The workdir itself (``config.json``,
 ``checkpoints/``, ``metrics.jsonl``) is :mod:`jaxtog.workdir`'s: on resume the latest
 *readable* checkpoint is restored (an unreadable newer one is reported and set aside)
 and ``metrics.jsonl`` loses the rows logged after it, so each step is logged once.
-Bad ``train`` settings are a ValueError naming the key (:func:`check_train_config`).
+Bad ``train`` / ``optim`` settings are a ConfigError naming the key (:func:`check_train_config`).
 
 Config sections read here (plain dicts): ``train`` (steps, batch_size, seed, log_every,
 checkpoint_every, keep_checkpoints, workers, prefetch, max_train_seconds) and ``optim``
@@ -45,7 +45,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxtog import workdir as workdirs
-from jaxtog.configs import apply_override  # noqa: F401 -- re-exported (train.loop.apply_override)
+from jaxtog.configs import ConfigError, apply_override  # noqa: F401 -- apply_override re-exported
 from jaxtog.data.pipeline import Prefetcher, merge_skips
 from jaxtog.workdir import read_metrics  # noqa: F401 -- re-exported (train.loop.read_metrics)
 
@@ -99,15 +99,15 @@ def make_optimizer(optim: Mapping[str, Any], total_steps: int
              "decay_factor", "nesterov", "decay_all", "b1", "b2", "eps"}
     unknown = sorted(set(optim) - known)
     if unknown:
-        raise ValueError(f"unknown optim settings {unknown}; known: {sorted(known)}")
+        raise ConfigError(f"unknown optim settings {unknown}; known: {sorted(known)}")
     name = optim.get("name", "sgd")
     if name not in ("sgd", "adam", "adamw"):
-        raise ValueError(f"optim.name must be 'sgd', 'adam' or 'adamw', got {name!r}")
+        raise ConfigError(f"optim.name must be 'sgd', 'adam' or 'adamw', got {name!r}")
     for key in ("lr", "momentum", "weight_decay", "clip_norm", "warmup_steps", "decay_at", "decay_factor",
                 "b1", "b2", "eps"):
         v = optim.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.number))):
-            raise ValueError(f"optim.{key} must be a number, got {v!r}")
+            raise ConfigError(f"optim.{key} must be a number, got {v!r}")
     sched = lr_schedule(float(optim.get("lr", 0.02)), total_steps, int(optim.get("warmup_steps", 0)),
                         float(optim.get("decay_at", 0.8)), float(optim.get("decay_factor", 0.1)))
     wd = float(optim.get("weight_decay") or 0.0)
@@ -254,7 +254,7 @@ def load_params_from(workdir: str | Path, like: TrainState, mesh: Mesh) -> Train
     problems += [f"{k}: shape {np.shape(gf[k])} != {tuple(v.shape)}" for k, v in wf.items()
                  if k in gf and tuple(np.shape(gf[k])) != tuple(v.shape)]
     if problems:
-        raise ValueError(f"--init-from {workdir} (step {step}) does not fit this model: "
+        raise workdirs.WorkdirError(f"--init-from {workdir} (step {step}) does not fit this model: "
                          + "; ".join(problems[:8]) + (" ..." if len(problems) > 8 else ""))
     leaves = [jnp.asarray(gf[jax.tree_util.keystr(k)], v.dtype)
               for k, v in jax.tree_util.tree_leaves_with_path(want)]
@@ -347,7 +347,7 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
 
     mesh = make_mesh()
     if int(tc["batch_size"]) % mesh.size:
-        raise ValueError(f"train.batch_size {tc['batch_size']} is not divisible by {mesh.size} devices")
+        raise ConfigError(f"train.batch_size {tc['batch_size']} is not divisible by {mesh.size} devices")
     tx, schedule = make_optimizer(config.get("optim", {}), total)
     state = create_state(init_fn, tx, jax.random.key(seed + 1), mesh)
     mngr = checkpoint_manager(workdir, keep=int(tc.get("keep_checkpoints", 3)))
@@ -476,24 +476,24 @@ def _write_config(workdir: Path, config: Mapping[str, Any]) -> None:
 def _whole(tc: Mapping[str, Any], key: str, default: Any, low: int) -> None:
     v = tc.get(key, default)
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-        raise ValueError(f"train.{key} must be an integer >= {low}, got {v!r}")
+        raise ConfigError(f"train.{key} must be an integer >= {low}, got {v!r}")
 
 
 def check_train_config(config: Mapping[str, Any]) -> None:
-    """ValueError naming the first bad ``train`` setting: ``steps``, ``batch_size``,
+    """ConfigError (a ValueError) naming the first bad ``train`` setting: ``steps``, ``batch_size``,
     ``log_every``, ``checkpoint_every``, ``keep_checkpoints`` integers >= 1, ``workers``
     >= 0, ``max_train_seconds`` None or a positive number. Called by :func:`train`;
     trainers call it before reading their data, so a bad flag fails at once."""
     tc = config.get("train")
     if not isinstance(tc, Mapping):
-        raise ValueError("config needs a 'train' section")
+        raise ConfigError("config needs a 'train' section")
     for key in ("steps", "batch_size"):
         if key not in tc:
-            raise ValueError(f"config train.{key} is missing")
+            raise ConfigError(f"config train.{key} is missing")
         _whole(tc, key, None, 1)
     for key, default in (("log_every", 50), ("checkpoint_every", 1000), ("keep_checkpoints", 3)):
         _whole(tc, key, default, 1)
     _whole(tc, "workers", 0, 0)
     ms = tc.get("max_train_seconds")
     if ms is not None and (isinstance(ms, bool) or not isinstance(ms, (int, float)) or not ms > 0):
-        raise ValueError(f"train.max_train_seconds must be None or a positive number, got {ms!r}")
+        raise ConfigError(f"train.max_train_seconds must be None or a positive number, got {ms!r}")

@@ -8,8 +8,9 @@ Data (``data.source``):
 * ``"ocid"`` (``--data DIR``): scenes in the OCID-grasp layout -- the synthetic world's
   output (``python -m sim.make_dataset``) or real OCID -- read with
   :class:`jaxtog.data.ocid.OCIDGrasp`; every instance becomes a magnified segment
-  (:mod:`jaxtog.data.segments`). Split and references: :func:`eval.matcher.split_scenes`
-  (held-out categories are the novel ones). A database JSON (``--database``, or
+  (:mod:`jaxtog.data.segments`). Split and references: :func:`jaxtog.matcher_protocol.split_scenes`
+  (held-out categories are the novel ones: the dataset's ``objectwise_categories.json``,
+  :func:`jaxtog.splits.read_objectwise_categories`). A database JSON (``--database``, or
   ``DIR/database.json`` when present) gives each category's first reference image.
 * ``"shapes"``: coloured OpenCV shapes, one category per shape (random colour, size,
   aspect, rotation, texture per instance): no files, for tests and the CPU ``tiny`` run.
@@ -19,7 +20,7 @@ Data (``data.source``):
 
 UMD_i crops are evaluated too when ``eval.umd`` points at them (default
 ``../shared/datasets/UMD_i`` when it exists; ``--umd none`` turns it off); see
-:func:`eval.matcher.split_umd` for the protocol, including the UMD objects that join
+:func:`jaxtog.matcher_protocol.split_umd` for the protocol, including the UMD objects that join
 training.
 
 Model and loss (``model``, ``loss``): :class:`jaxtog.models.embedder.Embedder` with a ResNet
@@ -33,127 +34,60 @@ mines one negative per pair. Augmentation on device: flips, quarter turns, colou
 scaling. Training goes through :func:`train.loop.train` (checkpoints, metrics.jsonl,
 time limit ``train.max_train_seconds``). The end of training prints the accuracy table
 and writes ``WORKDIR/matcher_results.json`` (plus the untrained network's row when
-``eval.at_start``).
+``eval.at_start``). A bad flag, ``--set`` item, dataset or workdir file ends the run with
+one line naming it and exit status 2; a non-finite loss with status 1.
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import dataclasses
-import importlib
-import json
 import re
+import sys
 import time
 from concurrent import futures
 from pathlib import Path
 from typing import Any, Sequence
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eval import matcher as em
+from jaxtog import configs
+from jaxtog import matcher_protocol as em
+from jaxtog import workdir as workdirs
 from jaxtog.data import io
 from jaxtog.data.balanced import BalancedBatchSampler
 from jaxtog.data.schema import Sample, SkipCounter, masks_to_boxes
 from jaxtog.data.segments import SegmentSet, magnified_segment, segments_from_samples
-from jaxtog.models.embedder import Embedder, batch_all_triplet_loss, reference_triplet_loss
+from jaxtog.data.shapes import SHAPES, shape_segments
+from jaxtog.splits import check_root, read_objectwise_categories
+from jaxtog.models.embedder import (REFERENCE_COLLECTION, Embedder, batch_all_triplet_loss,
+                                    embedder_from_config, reference_triplet_loss)
 from train import loop
 
 CONFIG_NAMES = ("resnet50", "resnet50_paper", "resnet18", "tiny")
+CONFIG_DIR = Path(__file__).parent / "configs"
 DEFAULT_UMD = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "UMD_i"
-REFERENCE = "reference"      # the extra collection holding the frozen reference stream
+REFERENCE = REFERENCE_COLLECTION      # the extra collection holding the frozen reference stream
+# What a command-line user can get wrong; main() prints these as one line and exits 2.
+USER_ERRORS = (configs.ConfigError, io.DatasetError, workdirs.WorkdirError, FileNotFoundError)
 
 
 # ============================================================================ config
 def load_config(name: str) -> dict[str, Any]:
-    if name not in CONFIG_NAMES:
-        raise ValueError(f"--config must be one of {CONFIG_NAMES}, got {name!r}")
-    return importlib.import_module(f"train.configs.matcher_{name}").get_config()
+    """``train/configs/matcher_<name>.py`` for a name of :data:`CONFIG_NAMES`, or a ``.py``
+    file defining ``get_config()`` (:func:`jaxtog.configs.load_config_file`)."""
+    return configs.load_config_file(name, CONFIG_DIR, "matcher_", CONFIG_NAMES)
 
 
 def apply_override(config: dict[str, Any], item: str) -> None:
-    """``"a.b=value"`` into ``config`` (:func:`train.loop.apply_override`)."""
-    loop.apply_override(config, item)
+    """``"a.b=value"`` into ``config`` (:func:`jaxtog.configs.apply_override`); ConfigError
+    names a bad key or value."""
+    configs.apply_override(config, item)
 
 
 # ============================================================================ data
-SHAPES = ("circle", "square", "triangle", "star", "cross", "ring", "hexagon", "arrow", "crescent", "tee")
-
-
-def _shape_polygon(name: str) -> list[np.ndarray]:
-    """Unit-size outline(s) of a shape, centred at 0 (several = union; ring/crescent via holes)."""
-    t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
-    circle = np.stack([np.cos(t), np.sin(t)], 1)
-    reg = lambda n, r=1.0, a0=0.0: np.stack([r * np.cos(a0 + 2 * np.pi * np.arange(n) / n),
-                                             r * np.sin(a0 + 2 * np.pi * np.arange(n) / n)], 1)
-    if name == "circle":
-        return [circle]
-    if name == "square":
-        return [np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * 0.85]
-    if name == "triangle":
-        return [reg(3, 1.0, -np.pi / 2)]
-    if name == "star":
-        outer, inner = reg(5, 1.0, -np.pi / 2), reg(5, 0.42, -np.pi / 2 + np.pi / 5)
-        return [np.stack([outer, inner], 1).reshape(-1, 2)]
-    if name == "cross":
-        a, b = 0.3, 1.0
-        return [np.array([[-a, -b], [a, -b], [a, -a], [b, -a], [b, a], [a, a], [a, b], [-a, b],
-                          [-a, a], [-b, a], [-b, -a], [-a, -a]], float)]
-    if name == "hexagon":
-        return [reg(6)]
-    if name == "arrow":
-        return [np.array([[-1, -0.3], [0.2, -0.3], [0.2, -0.8], [1, 0], [0.2, 0.8], [0.2, 0.3], [-1, 0.3]], float)]
-    if name == "tee":
-        return [np.array([[-1, -1], [1, -1], [1, -0.5], [0.25, -0.5], [0.25, 1], [-0.25, 1],
-                          [-0.25, -0.5], [-1, -0.5]], float)]
-    if name in ("ring", "crescent"):
-        return [circle]          # the hole is cut in _draw_shape
-    raise ValueError(f"unknown shape {name!r}; known: {SHAPES}")
-
-
-def _draw_shape(name: str, rng: np.random.Generator, canvas: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """One random instance of a shape on a random textured background -> (rgb, mask)."""
-    h, w = canvas
-    bg = rng.integers(0, 256, 3)
-    img = np.clip(bg + rng.normal(0, 25, (h, w, 3)), 0, 255).astype(np.uint8)
-    size = rng.uniform(0.25, 0.4) * min(h, w)
-    aspect = rng.uniform(0.75, 1.33)
-    angle = rng.uniform(0, 2 * np.pi)
-    centre = np.array([rng.uniform(0.35, 0.65) * w, rng.uniform(0.35, 0.65) * h])
-    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
-    scale = np.array([size * aspect, size / aspect])
-    to_px = lambda pts: np.round((pts * scale) @ rot.T + centre).astype(np.int32)
-    mask = np.zeros((h, w), np.uint8)
-    cv2.fillPoly(mask, [to_px(p) for p in _shape_polygon(name)], 1)
-    if name == "ring":
-        cv2.fillPoly(mask, [to_px(_shape_polygon("circle")[0] * 0.55)], 0)
-    elif name == "crescent":
-        cv2.fillPoly(mask, [to_px(_shape_polygon("circle")[0] * 0.85 + np.array([0.45, 0.0]))], 0)
-    colour = rng.integers(0, 256, 3)
-    shade = np.clip(colour + rng.normal(0, 12, (h, w, 3)), 0, 255).astype(np.uint8)
-    m = mask.astype(bool)
-    img[m] = shade[m]
-    return img, m
-
-
-def shape_segments(categories: Sequence[str] = SHAPES, per_category: int = 30, size: int = 64,
-                   seed: int = 0, canvas: tuple[int, int] = (96, 96)) -> SegmentSet:
-    """Magnified segments of random shape instances; each instance is its own "image"."""
-    imgs, masks, cats, sources = [], [], [], []
-    for ci, name in enumerate(categories):
-        for i in range(per_category):
-            rng = np.random.default_rng((seed, ci, i))
-            img, m = _draw_shape(name, rng, canvas)
-            seg, sm, _ = magnified_segment(img, m, size)
-            imgs.append(seg)
-            masks.append(sm)
-            cats.append(name)
-            sources.append(f"shapes/{name}/{i}#0")
-    return SegmentSet(np.stack(imgs), np.stack(masks), cats, sources)
-
-
 def ocid_segments(root: str | Path, split: str | None, size: int, min_pixels: int = 400,
                   max_images: int | None = None, workers: int = 8,
                   skips: SkipCounter | None = None) -> tuple[SegmentSet, str]:
@@ -246,20 +180,18 @@ def _default_database(root: str | Path) -> Path | None:
 
 def _novel_categories(dc: dict[str, Any], present: list[str]) -> tuple[list[str] | None, str]:
     """Held-out categories: ``data.novel_categories`` if set, else the dataset's own
-    object-wise split (``data_split/objectwise_categories.json``, "held_out"), else None
-    (a seeded split of the categories present)."""
+    object-wise split (its ``held_out`` names, :func:`jaxtog.splits.read_objectwise_categories`),
+    else None (a seeded split of the categories present)."""
     if dc.get("novel_categories"):
         return list(dc["novel_categories"]), "config"
-    path = Path(dc["root"]) / "data_split" / "objectwise_categories.json"
-    if path.is_file():
-        try:
-            held = json.loads(path.read_text())["held_out"]
-        except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise io.DatasetError(f"{path}: expected {{'held_out': [names]}} ({e})") from None
-        novel = [c for c in held if c in present]
+    listed = read_objectwise_categories(dc["root"])
+    if listed is not None:
+        if listed.held_out is None:
+            raise io.DatasetError(f"{listed.path}: expected 'held_out' (a list of category names)")
+        novel = [c for c in listed.held_out if c in present]
         if novel and len(novel) < len(present):
-            return novel, str(path)
-    return None, f"seeded split (data.split_seed, data.novel_fraction)"
+            return novel, str(listed.path)
+    return None, "seeded split (data.split_seed, data.novel_fraction)"
 
 
 def _resolve_umd(config: dict[str, Any]) -> Path | None:
@@ -288,6 +220,7 @@ def prepare_data(config: dict[str, Any]) -> Data:
         if not dc.get("root"):
             from sim.default_data import default_dataset
             dc["root"] = str(default_dataset(scenes=dc.get("default_scenes")))
+        check_root(dc["root"], "--data")
         skips = SkipCounter()
         segs, report = ocid_segments(dc["root"], dc.get("split"), size, int(dc["min_pixels"]),
                                      dc.get("max_images"), int(dc.get("workers", 8)), skips)
@@ -390,9 +323,8 @@ class MatcherBatches:
 
 # ============================================================================ model
 def build_model(config: dict[str, Any]) -> Embedder:
-    mc = config["model"]
-    dtype = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[mc.get("dtype", "float32")]
-    return Embedder(trunk=mc["trunk"], embed_dim=mc.get("embed_dim"), norm=mc.get("norm", "group"), dtype=dtype)
+    """The Embedder of ``config["model"]`` (:func:`jaxtog.models.embedder.embedder_from_config`)."""
+    return embedder_from_config(config["model"])
 
 
 def _model_variables(params: Any, extra: dict[str, Any]) -> dict[str, Any]:
@@ -435,13 +367,10 @@ def augment(images: jax.Array, rng: jax.Array, cfg: dict[str, Any]) -> jax.Array
 
 
 def make_loss_fn(model: Embedder, config: dict[str, Any], batches: MatcherBatches):
+    check_config(config)
     lc = config["loss"]
-    if lc["anchors"] not in ("batch", "references"):
-        raise ValueError(f"loss.anchors must be 'batch' or 'references', got {lc['anchors']!r}")
-    if lc["reference_stream"] not in ("shared", "frozen"):
-        raise ValueError(f"loss.reference_stream must be 'shared' or 'frozen', got {lc['reference_stream']!r}")
     if lc["anchors"] == "references" and batches.r < 1:
-        raise ValueError("loss.anchors='references' needs sampler.refs_per_class >= 1")
+        raise configs.ConfigError("loss.anchors='references' needs batches with references (refs_per_class >= 1)")
     group = batches.p + batches.r
     is_ref = np.tile(np.arange(group) >= batches.p, batches.k)
     q_pos, r_pos = np.flatnonzero(~is_ref), np.flatnonzero(is_ref)   # static positions
@@ -467,7 +396,7 @@ def make_loss_fn(model: Embedder, config: dict[str, Any], batches: MatcherBatche
 
 # ============================================================================ evaluation
 def make_embed(config: dict[str, Any]):
-    """``(variables, images) -> embeddings``, jitted once per run (see :func:`eval.matcher.make_embed_fn`)."""
+    """``(variables, images) -> embeddings``, jitted once per run (:func:`jaxtog.matcher_protocol.make_embed_fn`)."""
     model = build_model(config)
     return em.make_embed_fn(lambda v, x: model.apply(v, x), int(config["eval"]["batch_size"]))
 
@@ -485,22 +414,55 @@ def evaluate_variables(config: dict[str, Any], data: Data, variables: dict[str, 
 
 
 def restore_variables(workdir: str | Path) -> dict[str, Any]:
-    """``{"params", **extra}`` of a workdir's latest checkpoint."""
-    raw = loop.restore_latest_raw(workdir)
-    return {"params": raw["params"], **(raw.get("extra") or {})}
+    """``{"params", **extra}`` of a workdir's latest readable checkpoint (:mod:`jaxtog.workdir`)."""
+    return workdirs.restore_variables(workdir)[0]
 
 
 # ============================================================================ run
+def _batch_size(config: dict[str, Any]) -> int:
+    sc = config["sampler"]
+    refs = sc["refs_per_class"] if config["loss"]["anchors"] == "references" else 0
+    return sc["classes_per_batch"] * (sc["samples_per_class"] + refs)
+
+
+def check_config(config: dict[str, Any]) -> None:
+    """ConfigError naming the first bad setting, before any data is read: the ``train``
+    section (:func:`train.loop.check_train_config`, batch size from the sampler),
+    ``sampler`` counts, ``loss.anchors`` / ``loss.reference_stream``, ``data.source``."""
+    sc, lc = config.get("sampler", {}), config.get("loss", {})
+    for key, low in (("classes_per_batch", 2), ("samples_per_class", 1), ("refs_per_class", 0)):
+        v = sc.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise configs.ConfigError(f"sampler.{key} must be an integer >= {low}, got {v!r}")
+    if lc.get("anchors") not in ("batch", "references"):
+        raise configs.ConfigError(f"loss.anchors must be 'batch' or 'references', got {lc.get('anchors')!r}")
+    if lc.get("reference_stream") not in ("shared", "frozen"):
+        raise configs.ConfigError(f"loss.reference_stream must be 'shared' or 'frozen', "
+                                  f"got {lc.get('reference_stream')!r}")
+    if lc["anchors"] == "references" and sc["refs_per_class"] < 1:
+        raise configs.ConfigError("loss.anchors='references' needs sampler.refs_per_class >= 1")
+    if config.get("data", {}).get("source") not in ("shapes", "ocid", "arc"):
+        raise configs.ConfigError(f"data.source must be 'shapes', 'ocid' or 'arc', "
+                                  f"got {config.get('data', {}).get('source')!r}")
+    loop.check_train_config({**config, "train": {**config["train"], "batch_size": _batch_size(config)}})
+
+
 def run(config: dict[str, Any], workdir: str | Path, progress: bool = True) -> dict[str, Any]:
     """Prepare data, train, evaluate; returns (and writes) the results dict."""
 
     workdir = Path(workdir)
+    check_config(config)
+    if workdirs.config_path(workdir).exists():          # a broken one fails before the data is read
+        workdirs.read_config(workdir)
     t0 = time.perf_counter()
     data = prepare_data(config)
     sc = config["sampler"]
-    batches = MatcherBatches(data, sc["classes_per_batch"], sc["samples_per_class"],
-                             sc["refs_per_class"] if config["loss"]["anchors"] == "references" else 0,
-                             int(config["train"]["seed"]))
+    try:
+        batches = MatcherBatches(data, sc["classes_per_batch"], sc["samples_per_class"],
+                                 sc["refs_per_class"] if config["loss"]["anchors"] == "references" else 0,
+                                 int(config["train"]["seed"]))
+    except ValueError as e:      # e.g. fewer trainable classes than sampler.classes_per_batch
+        raise configs.ConfigError(f"sampler: {e}") from None
     if len(batches.sampler.dropped_classes):
         print("not trained (fewer than 2 training segments): "
               + ", ".join(data.vocab[c] for c in batches.sampler.dropped_classes))
@@ -541,10 +503,11 @@ def run(config: dict[str, Any], workdir: str | Path, progress: bool = True) -> d
     return results
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    ap = argparse.ArgumentParser(description="Train the OS-TOG object matcher (N-net) and report "
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m train.matcher",
+                                 description="Train the OS-TOG object matcher (N-net) and report "
                                              "Table IV-style accuracies.")
-    ap.add_argument("--config", default="resnet50", choices=CONFIG_NAMES)
+    ap.add_argument("--config", default="resnet50", help=f"one of {CONFIG_NAMES} or a config .py file")
     ap.add_argument("--data", default=None, help="OCID-layout dataset folder (synthetic scenes)")
     ap.add_argument("--arc", default=None, help="ARC 2017 image-matching data folder instead")
     ap.add_argument("--database", default=None, help="database JSON with reference images")
@@ -555,24 +518,33 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     help="override a config value, e.g. --set loss.semi_hard=True")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    config = load_config(args.config)
     if args.data and args.arc:
         ap.error("give --data or --arc, not both")
-    if args.data:
-        config["data"].update(source="ocid", root=args.data)
-    if args.arc:
-        config["data"].update(source="arc", root=args.arc)
-    if args.database:
-        config["data"]["database"] = args.database
-    if args.umd is not None:
-        config["eval"]["umd"] = args.umd
-    if args.steps is not None:
-        config["train"]["steps"] = args.steps
-    for item in args.set:
-        apply_override(config, item)
-    workdir = args.workdir or f"workdirs/matcher_{args.config}"
-    return run(config, workdir, progress=not args.no_progress)
+    try:
+        config = load_config(args.config)
+        if args.data:
+            config["data"].update(source="ocid", root=args.data)
+        if args.arc:
+            config["data"].update(source="arc", root=args.arc)
+        if args.database:
+            config["data"]["database"] = args.database
+        if args.umd is not None:
+            config["eval"]["umd"] = args.umd
+        if args.steps is not None:
+            config["train"]["steps"] = args.steps
+        for item in args.set:
+            apply_override(config, item)
+        check_config(config)
+        workdir = args.workdir or f"workdirs/matcher_{Path(args.config).stem}"
+        run(config, workdir, progress=not args.no_progress)
+    except loop.NonFiniteLoss as e:
+        print(f"\nERROR: {e}", file=sys.stderr)
+        return 1
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -18,7 +18,7 @@ a resumed run sees exactly the data an uninterrupted one would, whatever the num
 workers. :class:`Prefetcher` computes batches ahead in worker processes (shared-memory
 slots) or threads.
 
-Batch dict (see ``/work/notes/GSMR_CONTRACT.md``): ``scene [B, H, W, 3] uint8``,
+Batch dict (what :class:`jaxtog.models.gsmr.GSMRCNN` trains on): ``scene [B, H, W, 3] uint8``,
 ``target [B, T, T, 3] uint8``, ``gt_boxes [B, I, 4] float32``, ``gt_masks [B, I, H, W]
 bool``, ``gt_valid [B, I] bool``, ``gt_grasps [B, I, G, 5] float32``, ``gt_grasp_valid
 [B, I, G] bool``, plus bookkeeping the model ignores: ``scale [B] float32`` (input pixels

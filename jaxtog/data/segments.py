@@ -6,9 +6,9 @@ ones shrunk, the aspect ratio kept), and pad the shorter side to ``size`` x ``si
 (centred, zeros). :class:`SegmentTransform` records the crop, scale and offset so a
 prediction on the segment (e.g. an affordance mask) maps back to the source image.
 
-Pixel convention as in DESIGN.md: a box ``(x1, y1, x2, y2)`` covers columns x1..x2-1; a
-segment pixel (i, j) centred at (j + 0.5, i + 0.5) comes from source point
-``(x1 + (j + 0.5 - ox) / scale, y1 + (i + 0.5 - oy) / scale)``.
+Pixel convention as in the README's Conventions: a box ``(x1, y1, x2, y2)`` covers
+columns x1..x2-1; a segment pixel (i, j) centred at (j + 0.5, i + 0.5) comes from source
+point ``(x1 + (j + 0.5 - ox) / scale, y1 + (i + 0.5 - oy) / scale)``.
 """
 from __future__ import annotations
 

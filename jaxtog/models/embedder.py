@@ -20,10 +20,15 @@ Losses, all on L2 (not squared) distances as OS-TOG's ``F.pairwise_distance`` +
 
 Everything here is jittable: fixed shapes, validity masks, no Python control flow on
 values.
+
+A trained matcher (a ``python -m train.matcher`` workdir) is loaded with
+:func:`load_embedder` ``(workdir, level="C5") -> (Embedder, variables)``; its ``model``
+config section becomes an Embedder with :func:`embedder_from_config`.
 """
 from __future__ import annotations
 
-from typing import Any
+from pathlib import Path
+from typing import Any, Mapping
 
 import flax.linen as nn
 import jax
@@ -91,6 +96,43 @@ class Embedder(nn.Module):
         if self.project is not None:
             z = self.project(z)
         return l2_normalise(z)
+
+
+# ----------------------------------------------------------------------------- configs, workdirs
+# The variable collection of the frozen reference stream (train.matcher's two-stream
+# option): training state only, never part of the model's own variables.
+REFERENCE_COLLECTION = "reference"
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def embedder_from_config(model: Mapping[str, Any], level: str = "C5") -> Embedder:
+    """An Embedder from a matcher config's ``model`` section (``trunk``, ``embed_dim``,
+    ``norm``, ``dtype`` "float32" | "bfloat16"), pooling / returning ``level``."""
+    dtype = model.get("dtype", "float32")
+    if dtype not in DTYPES:
+        raise ValueError(f"model.dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+    if "trunk" not in model:
+        raise ValueError(f"model section needs 'trunk', got keys {sorted(model)}")
+    return Embedder(trunk=model["trunk"], embed_dim=model.get("embed_dim"), norm=model.get("norm", "group"),
+                    level=level, dtype=DTYPES[dtype])
+
+
+def load_embedder(workdir: str | Path, level: str = "C5") -> tuple[Embedder, dict[str, Any]]:
+    """``(Embedder at level, variables)`` of a ``python -m train.matcher`` workdir: its
+    ``config.json`` model section and its latest readable checkpoint, the frozen
+    reference stream left out. Errors name the file (:mod:`jaxtog.workdir`)."""
+    from jaxtog import workdir as workdirs
+    config = workdirs.read_config(workdir)
+    section = config.get("model")
+    if not isinstance(section, Mapping):
+        raise workdirs.WorkdirError(f"{workdirs.config_path(workdir)}: no 'model' section; is {workdir} "
+                                    "a python -m train.matcher workdir?")
+    try:
+        model = embedder_from_config(section, level)
+    except ValueError as e:
+        raise workdirs.WorkdirError(f"{workdirs.config_path(workdir)}: {e}") from None
+    variables, _ = workdirs.restore_variables(workdir)
+    return model, {k: v for k, v in variables.items() if k != REFERENCE_COLLECTION}
 
 
 # ----------------------------------------------------------------------------- distances

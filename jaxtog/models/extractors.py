@@ -24,38 +24,12 @@ mirror the image), and ``saliency(images)`` gives a ``[B, g, g]`` saliency map o
 """
 from __future__ import annotations
 
-from typing import Callable, Protocol
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtog.models.extractor_base import _REGISTRY, Extractor, extractor_names, register, resize_masks  # noqa: F401
 from jaxtog.models.kmeans import l2_normalize
-
-_REGISTRY: dict[str, Callable[..., "Extractor"]] = {}
-
-
-class Extractor(Protocol):
-    name: str
-    size: int      # side S the crops are resized to
-    stride: int    # pixels per descriptor cell at size S
-
-    def describe(self, images: np.ndarray, masks: np.ndarray, flip: bool = False
-                 ) -> tuple[jnp.ndarray, jnp.ndarray]: ...
-    def __call__(self, images: np.ndarray, masks: np.ndarray) -> jnp.ndarray: ...
-    def saliency(self, images: np.ndarray) -> jnp.ndarray | None: ...
-
-
-def register(name: str):
-    def deco(factory):
-        _REGISTRY[name] = factory
-        return factory
-    return deco
-
-
-def extractor_names() -> tuple[str, ...]:
-    return tuple(sorted(_REGISTRY))
-
 
 def make_extractor(name: str, **kwargs) -> Extractor:
     """Build a registered extractor; unknown names raise naming the known ones."""
@@ -131,13 +105,6 @@ def grid_pool(desc: jnp.ndarray, masks: jnp.ndarray, cells: int = 4) -> jnp.ndar
     cnt = onehot.sum((1, 2))[..., None]
     pooled = sums / jnp.maximum(cnt, 1.0)
     return l2_normalize(pooled.reshape(b, -1))
-
-
-def resize_masks(masks: jnp.ndarray, g: int) -> jnp.ndarray:
-    """``[B, S, S] bool -> [B, g, g] bool``: cell is object where most of it is."""
-    b, s, _ = masks.shape
-    f = s // g
-    return masks.astype(jnp.float32).reshape(b, g, f, g, f).mean((2, 4)) >= 0.5
 
 
 # ----------------------------------------------------------------------------- dino_vits8
@@ -236,7 +203,8 @@ class BackboneExtractor:
             if not workdir:
                 raise ValueError("backbone needs workdir=DIR, a trained python -m train.matcher work "
                                  "directory (config.json + checkpoints/)")
-            model, variables = _load_matcher(workdir, level)
+            from jaxtog.models.embedder import load_embedder
+            model, variables = load_embedder(workdir, level)
         self.model, self.variables = model, variables
         self.size, self.input_size, self.batch = size, input_size, batch
         self.mask_background = mask_background
@@ -269,31 +237,13 @@ class BackboneExtractor:
         return None
 
 
-def _load_matcher(workdir: str, level: str):
-    """(Embedder at ``level``, variables) from a matcher work directory."""
-    import json
-    from pathlib import Path
-
-    from jaxtog.models.embedder import Embedder
-    from train.matcher import restore_variables
-
-    cfg_path = Path(workdir) / "config.json"
-    if not cfg_path.is_file():
-        raise FileNotFoundError(f"{cfg_path}: missing; is {workdir} a python -m train.matcher work directory?")
-    mc = json.loads(cfg_path.read_text())["model"]
-    dtype = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[mc.get("dtype", "float32")]
-    model = Embedder(trunk=mc["trunk"], embed_dim=mc.get("embed_dim"), norm=mc.get("norm", "group"),
-                     level=level, dtype=dtype)
-    raw = restore_variables(workdir)
-    variables = {k: v for k, v in raw.items() if k in ("params", "batch_stats")}
-    return model, variables
-
-
 @register("backbone")
 def _make_backbone(**kwargs) -> BackboneExtractor:
     return BackboneExtractor(**kwargs)
 
 
-# Imported last, for its @register("classical") side effect: it needs register and the
-# helpers above, so it cannot be imported before they are defined.
+# Imported for its @register("classical") side effect. Last, because classical_features
+# still imports register / resize_masks from this module (re-exported from
+# extractor_base); once it imports them from jaxtog.models.extractor_base this import can
+# join the others at the top.
 from jaxtog.models import classical_features  # noqa: E402,F401

@@ -8,7 +8,7 @@
 
 (``python -m train.gsmr`` with no flags on a GPU is the first line.)
 
-From the paper / public code (``/work/shared/REFERENCE.md``): SGD momentum 0.9, weight
+From the paper / public code (valerija-h/grasping_siamese_mask_rcnn): SGD momentum 0.9, weight
 decay 1e-4, lr 0.02 then 0.002 for the last fifth, gradient clip 5, 25 epochs x 150
 steps = 3750 steps, loss weights 2 / 0.1 / 2 / 0.5 / 1 / 0.8, 5 GT instances x 10 GT
 grasps, 96 x 96 targets cut with their mask, 50 % flip / 50 % +-90 deg turns of the
