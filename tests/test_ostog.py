@@ -318,3 +318,19 @@ def test_real_affcorrs_transfers_the_part_onto_the_matched_object(database):
     assert _iou(res.task_region, parts[0]["grasp"]) > 0.6, _iou(res.task_region, parts[0]["grasp"])
     res = ostog.reason(scene, "hammer", "handover")
     assert _iou(res.task_region, parts[0]["pound"]) > 0.6, _iou(res.task_region, parts[0]["pound"])
+
+
+def test_segment_round_trip_is_exact_where_nearest_is_not():
+    """A small disc magnified to 256 and mapped back: bilinear (segment_to_source) gives it
+    back; SegmentTransform.to_source's nearest resize shifts it (why the pipeline does not use it)."""
+    from jaxtog.ostog import segment_to_source
+    img = np.zeros((60, 80, 3), np.uint8)
+    m = np.zeros((60, 80), np.uint8)
+    cv2.ellipse(m, (37, 29), (9, 5), 30, 0, 360, 1, -1)
+    m = m > 0
+    img[m] = 200
+    _, crop_mask, t = magnified_segment(img, m, 256)
+    assert _iou(segment_to_source(crop_mask.astype(np.float32), t), m) == 1.0
+    assert _iou(t.to_source(crop_mask), m) < 0.95
+    back = into_segment(m, t)
+    assert _iou(back, crop_mask) > 0.97

@@ -1,0 +1,282 @@
+"""OS-TOG on the synthetic test scenes: Table V (affordance recognition) and the speed split.
+
+::
+
+    python -m eval.ostog_tables --segmenter S --matcher M --grasp-detector G \\
+        [--data DIR] [--split validation_0] [--images N] [--inter-refs 3] [--speed] [--out FILE]
+
+Table V. For every test image and every database object whose category is in it (one
+*presentation*), the pipeline (:class:`jaxtog.ostog.OSTOG`) segments the scene and
+matches the object. *Detected*: some kept segment covers an instance of that category
+(mask IoU >= 0.5); *matched*: the chosen segment does. Where it is matched, every
+affordance ``a`` of the object is transferred onto the chosen segment and scored against
+the rendered part mask of the instance the segment lies on (``affordance/<stem>.png``
+bit ``a`` within the instance's mask; parts hidden in the view are skipped and counted):
+
+* **intra-class**: the reference is the object's own database entry (what the pipeline
+  does for a task ``"a"``);
+* **inter-class**: the reference is another database object that has ``a`` (up to
+  ``--inter-refs`` of them, a seeded sample), its rotation chosen the same way;
+* the **floor**: the whole chosen segment as the prediction.
+
+IoU and F^w (:mod:`jaxtog.metrics.affordance`) are computed on the box of the instance
+and the segment together, grown by 8 pixels; the table gives the mean per affordance and
+the mean over affordances, with the matching rate beside it.
+
+Speed (``--speed``): one 640 x 480 test scene, an (object, task) whose answer needs a
+transfer; after ``--warmup`` calls, the median of ``--repeats`` calls of
+:meth:`~jaxtog.OSTOG.predict` per stage (each stage waited for with
+``jax.block_until_ready``; the reference embeddings and AffCorrs' reference encoding are
+cached per object after the first call, so ``reference`` is then ~0).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from eval.ostog import add_model_args, build_ostog
+from jaxtog.database import Constraint, load_database
+from jaxtog.metrics.affordance import mask_iou, weighted_f_measure
+from sim import trial_data as td
+
+MATCH_IOU = 0.5
+CROP_MARGIN = 8
+
+
+# ============================================================================ ground truth
+@dataclasses.dataclass
+class SceneTruth:
+    """A rendered test image and its labels: instance ``ids [K]``, ``categories``,
+    ``masks [K, H, W]`` and the affordance bit image ``bits [H, W]`` (bit k - 1 = id k)."""
+
+    image: np.ndarray
+    ids: np.ndarray
+    categories: list[str]
+    masks: np.ndarray
+    bits: np.ndarray
+
+    @classmethod
+    def load(cls, img: td.ImageRecord) -> "SceneTruth":
+        from jaxtog.data.io import read_label_image, read_rgb
+        from sim.scene import load_scene
+        inst = read_label_image(img.path("seg_mask_instances_combi", "png"), "instance mask")
+        cats = {o.instance_id: o.category for o in load_scene(img.path("scene", "json")).objects}
+        ids = np.unique(inst)
+        ids = ids[ids > 0]
+        return cls(read_rgb(img.path("rgb", "png")), ids, [cats.get(int(i), "?") for i in ids],
+                   inst[None] == ids[:, None, None], read_label_image(img.path("affordance", "png"), "affordance"))
+
+    def affordance(self, k: int, name: str) -> np.ndarray:
+        from jaxtog.affordances import affordance_id
+        return self.masks[k] & ((self.bits >> (affordance_id(name) - 1)) & 1 > 0)
+
+    def region(self, k: int, c: Constraint) -> np.ndarray:
+        """The task region of instance ``k`` under a constraint (the database's rule)."""
+        if c.kind == "whole":
+            return self.masks[k].copy()
+        part = self.affordance(k, c.affordance)
+        return part if c.kind == "part" else self.masks[k] & ~part
+
+    def hit(self, mask: np.ndarray) -> tuple[int, float]:
+        """``(instance index with the highest mask IoU, that IoU)``; (-1, 0) without instances."""
+        if not len(self.ids):
+            return -1, 0.0
+        inter = (self.masks & mask).sum((1, 2))
+        union = (self.masks | mask).sum((1, 2))
+        iou = inter / np.maximum(union, 1)
+        k = int(np.argmax(iou))
+        return k, float(iou[k])
+
+
+def crop_scores(pred: np.ndarray, gt: np.ndarray, around: np.ndarray) -> tuple[float, float]:
+    """``(IoU, F^w)`` of ``pred`` against ``gt`` on the box of ``around`` + 8 px."""
+    ys, xs = np.nonzero(around)
+    h, w = gt.shape
+    sl = np.s_[max(ys.min() - CROP_MARGIN, 0):min(ys.max() + 1 + CROP_MARGIN, h),
+               max(xs.min() - CROP_MARGIN, 0):min(xs.max() + 1 + CROP_MARGIN, w)]
+    return mask_iou(pred[sl], gt[sl]), weighted_f_measure(pred[sl], gt[sl])
+
+
+# ============================================================================ Table V
+def presentations(truth: SceneTruth, db) -> list[str]:
+    """Database objects whose category is in the image (each once)."""
+    return [c for c in dict.fromkeys(truth.categories) if c in db.objects]
+
+
+def table_v(ostog, images: Sequence[td.ImageRecord], inter_refs: int = 3, seed: int = 0,
+            progress: bool = True) -> dict:
+    """Affordance recognition over ``images`` (module docstring): per-presentation rows and summary."""
+    db = ostog.database
+    rng = np.random.default_rng(seed)
+    holders = {a: [o for o, obj in db.objects.items() if a in obj.parts]
+               for obj in db.objects.values() for a in obj.parts}
+    rows, scores = [], {"intra": {}, "inter": {}, "floor": {}}
+    skipped = {"part not visible in the view": 0, "no other object has the affordance": 0}
+    t0 = time.perf_counter()
+    for n, img in enumerate(images):
+        truth = SceneTruth.load(img)
+        scene = ostog.analyse(truth.image)
+        for c in presentations(truth, db):
+            present = [k for k, cat in enumerate(truth.categories) if cat == c]
+            detected = any(truth.hit(m)[1] >= MATCH_IOU and truth.categories[truth.hit(m)[0]] == c
+                           for m in scene.segments.masks)
+            _, chosen, status = ostog.match(scene, c)
+            k, iou = truth.hit(scene.segments.masks[chosen]) if chosen >= 0 else (-1, 0.0)
+            matched = chosen >= 0 and iou >= MATCH_IOU and truth.categories[k] == c
+            rows.append({"image": img.key, "object": c, "instances": len(present), "detected": bool(detected),
+                         "matched": bool(matched), "status": status, "match_iou": iou})
+            if not matched:
+                continue
+            seg_mask = scene.segments.masks[chosen]
+            around = seg_mask | truth.masks[k]
+            angle, _ = ostog.choose_rotation(scene, chosen, c)
+            for a, part in db.objects[c].parts.items():
+                gt = truth.affordance(k, a)
+                if not gt.any():
+                    skipped["part not visible in the view"] += 1
+                    continue
+                pred = ostog.region(scene, chosen, c, part, angle)
+                scores["intra"].setdefault(a, []).append(crop_scores(pred, gt, around))
+                scores["floor"].setdefault(a, []).append(crop_scores(seg_mask, gt, around))
+                others = [o for o in holders[a] if o != c]
+                if not others:
+                    skipped["no other object has the affordance"] += 1
+                    continue
+                for o in rng.permutation(others)[:inter_refs]:
+                    o = str(o)
+                    ang, _ = ostog.choose_rotation(scene, chosen, o)
+                    pred = ostog.region(scene, chosen, o, db.objects[o].parts[a], ang)
+                    scores["inter"].setdefault(a, []).append(crop_scores(pred, gt, around))
+        if progress:
+            print(f"\r  {n + 1}/{len(images)} images, {len(rows)} presentations, "
+                  f"{time.perf_counter() - t0:.0f}s", end="", flush=True)
+    if progress:
+        print(flush=True)
+    return {"rows": rows, "summary": summarise(rows, scores), "skipped": skipped}
+
+
+def summarise(rows: list[dict], scores: dict) -> dict:
+    n = len(rows)
+    out = {"presentations": n, "detected": sum(r["detected"] for r in rows),
+           "matched": sum(r["matched"] for r in rows)}
+    out["detection_rate"] = out["detected"] / n if n else float("nan")
+    out["matching_rate"] = out["matched"] / n if n else float("nan")
+    for split, per in scores.items():
+        affs = {a: {"iou": float(np.mean([s[0] for s in v])), "fw": float(np.mean([s[1] for s in v])),
+                    "pairs": len(v)} for a, v in sorted(per.items())}
+        out[split] = {"per_affordance": affs,
+                      "mean_iou": float(np.mean([v["iou"] for v in affs.values()])) if affs else float("nan"),
+                      "mean_fw": float(np.mean([v["fw"] for v in affs.values()])) if affs else float("nan"),
+                      "pairs": sum(v["pairs"] for v in affs.values())}
+    return out
+
+
+def format_table_v(s: dict) -> str:
+    lines = [f"Table V (synthetic test scenes): {s['presentations']} presentations; object detected "
+             f"{s['detected']} ({100 * s['detection_rate']:.1f} %), matched {s['matched']} "
+             f"({100 * s['matching_rate']:.1f} %); IoU / F^w where matched",
+             f"  {'affordance':12s} {'intra IoU':>9s} {'F^w':>6s} {'n':>5s}   {'inter IoU':>9s} {'F^w':>6s} {'n':>5s}"
+             f"   {'floor IoU':>9s} {'F^w':>6s}"]
+    affs = sorted(set(s["intra"]["per_affordance"]) | set(s["inter"]["per_affordance"]))
+    nan = {"iou": float("nan"), "fw": float("nan"), "pairs": 0}
+    for a in affs:
+        i, e, f = (s[k]["per_affordance"].get(a, nan) for k in ("intra", "inter", "floor"))
+        lines.append(f"  {a:12s} {i['iou']:9.3f} {i['fw']:6.3f} {i['pairs']:5d}   {e['iou']:9.3f} {e['fw']:6.3f} "
+                     f"{e['pairs']:5d}   {f['iou']:9.3f} {f['fw']:6.3f}")
+    lines.append(f"  {'mean':12s} {s['intra']['mean_iou']:9.3f} {s['intra']['mean_fw']:6.3f} {s['intra']['pairs']:5d}"
+                 f"   {s['inter']['mean_iou']:9.3f} {s['inter']['mean_fw']:6.3f} {s['inter']['pairs']:5d}"
+                 f"   {s['floor']['mean_iou']:9.3f} {s['floor']['mean_fw']:6.3f}   goal: mean IoU >= 0.80 (both)")
+    return "\n".join(lines)
+
+
+# ============================================================================ speed
+def speed(ostog, images: Sequence[td.ImageRecord], warmup: int = 3, repeats: int = 20,
+          size: tuple[int, int] = (480, 640)) -> dict:
+    """Median per-stage milliseconds of ``predict`` on the first ``size`` (H, W) image with
+    an object that has a part task (module docstring)."""
+    db = ostog.database
+    for img in images:
+        truth = SceneTruth.load(img)
+        if truth.image.shape[:2] != tuple(size):
+            continue
+        for c in presentations(truth, db):
+            tasks = [t for t, task in db.tasks.items()
+                     if task.constraint.kind != "whole" and task.constraint.affordance in db.objects[c].parts]
+            if tasks:
+                break
+        else:
+            continue
+        break
+    else:
+        raise SystemExit(f"speed: no {size[1]}x{size[0]} test image with an object and a part task")
+    task = tasks[0]
+    for _ in range(warmup):
+        ostog.predict(truth.image, c, task)
+    runs = [ostog.predict(truth.image, c, task).timings_ms for _ in range(repeats)]
+    stages = list(dict.fromkeys(k for r in runs for k in r))
+    med = {k: float(np.median([r.get(k, 0.0) for r in runs])) for k in stages}
+    import jax
+    return {"image": img.key, "size": list(size), "object": c, "task": task, "warmup": warmup, "repeats": repeats,
+            "device": str(jax.devices()[0].device_kind), "median_ms": med,
+            "statuses": sorted({ostog.predict(truth.image, c, task).status})}
+
+
+def format_speed(s: dict) -> str:
+    med = s["median_ms"]
+    parts = ", ".join(f"{k} {v:.2f}" for k, v in med.items() if k != "total")
+    return (f"OS-TOG speed ({s['device']}, {s['size'][1]}x{s['size'][0]} {s['image']}, {s['object']} / {s['task']}, median of "
+            f"{s['repeats']} after {s['warmup']} warm-up): total {med['total']:.1f} ms per scene "
+            f"(goal <= 30 ms)\n  per stage (ms): {parts}")
+
+
+# ============================================================================ main
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.ostog_tables", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, help="a sim.make_dataset folder (test scenes + reference/database.json)")
+    ap.add_argument("--split", default="validation_0", help="data_split/<name>.txt; 'all' = every image")
+    ap.add_argument("--images", type=int, default=0, help="at most this many images (0 = all), a seeded sample")
+    ap.add_argument("--inter-refs", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--speed", action="store_true", help="also time the stages")
+    ap.add_argument("--speed-only", action="store_true")
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--out", default=None, help="JSON of every row and summary")
+    add_model_args(ap)
+    args = ap.parse_args(argv)
+    root = Path(args.data)
+    images = td.discover_images(root, None if args.split == "all" else args.split)
+    if args.images and len(images) > args.images:
+        pick = np.sort(np.random.default_rng(args.seed).choice(len(images), args.images, replace=False))
+        images = [images[i] for i in pick]
+    ostog = build_ostog(args, load_database(root / "reference" / "database.json"))
+    out = {"command": "python -m eval.ostog_tables " + " ".join(sys.argv[1:] if argv is None else argv),
+           "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "data": str(root), "split": args.split,
+           "images": len(images), "segment_threshold": ostog.segment_threshold,
+           "grasp_threshold": ostog.grasp_threshold}
+    if not args.speed_only:
+        t0 = time.perf_counter()
+        res = table_v(ostog, images, args.inter_refs, args.seed)
+        out["table_v"] = res
+        print(format_table_v(res["summary"]))
+        print("  skipped: " + ", ".join(f"{v} {k}" for k, v in res["skipped"].items())
+              + f"; {time.perf_counter() - t0:.0f}s")
+    if args.speed or args.speed_only:
+        out["speed"] = speed(ostog, images, args.warmup, args.repeats)
+        print(format_speed(out["speed"]))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(out, indent=1, default=float))
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,176 @@
+"""Table V, the speed split and the Table VI grasp source, with an oracle pipeline on a
+rendered synthetic scene (marker, two bowls, frying pan).
+
+The oracle segments every instance but the frying pan's, embeds each segment as the
+one-hot of its true category, transfers "the whole object" and puts one grasp per
+instance on its grasp part (else its centre). So the expected counts are known: 3
+presentations, 2 matched; intra-class scores equal the floor's; Table VI's in-region
+verdicts follow the ground-truth part masks.
+"""
+import argparse
+import os
+
+import numpy as np
+import pytest
+
+from eval.ostog_tables import SceneTruth, crop_scores, speed, table_v
+from eval.sim_source_ostog import OSTOGSource, touched_task_part
+from jaxtog.data.segments import magnified_segment
+from jaxtog.database import load_database, reference_image
+from jaxtog.ostog import OSTOG
+from sim import trial_data as td
+
+SIZE = 64
+DROPPED = "frying_pan"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    from sim import make_dataset as md
+    try:
+        from sim.render import SceneRenderer
+        SceneRenderer(64, 48).close()
+    except Exception as e:  # no EGL/OSMesa here
+        pytest.skip(f"no offscreen OpenGL (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): {e}")
+    root = tmp_path_factory.mktemp("ostog_tables") / "data"
+    md.generate(root, md.DatasetConfig(scenes=1, seed=3, views=("top",), max_objects=4, width=320, height=240,
+                                       instances=2), workers=1, progress=False)
+    return root
+
+
+def _centre(mask):
+    ys, xs = np.nonzero(mask)
+    k = np.argmin((ys - ys.mean()) ** 2 + (xs - xs.mean()) ** 2)
+    return float(xs[k]) + 0.5, float(ys[k]) + 0.5
+
+
+def oracle(root):
+    db = load_database(root / "reference" / "database.json")
+    names = list(db.objects)
+    images = td.discover_images(root, None)
+    truths = {img.key: SceneTruth.load(img) for img in images}
+    crops = {}
+    for t in truths.values():
+        for k, c in enumerate(t.categories):
+            crops[magnified_segment(t.image, t.masks[k], SIZE)[0].tobytes()] = names.index(c)
+    refs = {magnified_segment(reference_image(db, o), db.objects[o].mask, SIZE)[0].tobytes(): i
+            for i, o in enumerate(names)}
+    eye = np.eye(len(names), dtype=np.float32)
+
+    def embed(x):
+        return np.stack([eye[crops[c.tobytes()]] if c.tobytes() in crops else np.zeros(len(names), np.float32)
+                         for c in x])
+
+    def embed_reference(x):                  # every turn of one reference: its one-hot (ties -> 0 deg)
+        return np.tile(eye[refs[x[0].tobytes()]], (len(x), 1))
+
+    def segment(image):
+        t = next(t for t in truths.values() if np.array_equal(t.image, image))
+        keep = [k for k, c in enumerate(t.categories) if c != DROPPED]
+        m = t.masks[keep]
+        boxes = np.array([[*np.nonzero(x.any(0))[0][[0, -1]], *np.nonzero(x.any(1))[0][[0, -1]]] for x in m],
+                         np.float32)[:, [0, 2, 1, 3]] + [0, 0, 1, 1]
+        return {"boxes": boxes, "scores": np.full(len(m), 0.95, np.float32), "masks": m, "num_valid": len(m)}
+
+    def grasps(image):
+        t = next(t for t in truths.values() if np.array_equal(t.image, image))
+        g = []
+        for k in range(len(t.ids)):
+            part = t.affordance(k, "grasp")
+            g.append((*_centre(part if part.any() else t.masks[k]), 20.0, 8.0, 0.0))
+        g.append((2.5, 2.5, 10.0, 5.0, 0.0))                      # on the table, the most confident
+        s = [0.9] * len(t.ids) + [0.99]
+        return {"grasps": np.array(g, np.float32), "scores": np.array(s, np.float32),
+                "classes": np.ones(len(s), np.int32), "num_valid": len(s)}
+
+    def everything(key, ref_image, ref_obj, ref_part, angle, tgt_image, tgt_mask):
+        return np.ones(tgt_mask.shape, np.float32)           # cut to the segment: the whole object
+
+    ostog = OSTOG(segment, embed, grasps, db, transfer=everything, embed_reference=embed_reference,
+                  segment_size=SIZE)
+    return ostog, images, truths
+
+
+def test_table_v_counts_matches_and_scores_where_matched(data):
+    ostog, images, truths = oracle(data)
+    res = table_v(ostog, images, inter_refs=2, progress=False)
+    s = res["summary"]
+    cats = sorted({c for t in truths.values() for c in t.categories})
+    assert cats == ["bowl", "frying_pan", "marker"]
+    assert s["presentations"] == 3 and s["matched"] == 2 and s["detected"] == 2
+    assert {r["object"]: r["matched"] for r in res["rows"]} == {"bowl": True, "frying_pan": False, "marker": True}
+    # the transfer returns the whole object: intra (and inter) = the floor, pair for pair
+    for a, v in s["floor"]["per_affordance"].items():
+        assert s["intra"]["per_affordance"][a] == pytest.approx(v)
+    assert set(s["intra"]["per_affordance"]) <= {"grasp", "write", "contain"}
+    assert s["inter"]["pairs"] > 0
+    # the one "grasp" pair is the marker's (bowls have no grasp part, the pan is unmatched):
+    # its floor is the marker's mask against its grasp part, IoU by hand
+    t = next(iter(truths.values()))
+    k = t.categories.index("marker")
+    gt = t.affordance(k, "grasp")
+    floor = s["floor"]["per_affordance"]["grasp"]
+    assert floor["pairs"] == 1
+    assert floor["iou"] == pytest.approx(gt.sum() / t.masks[k].sum())
+    assert floor["fw"] == pytest.approx(crop_scores(t.masks[k], gt, t.masks[k])[1])
+
+
+def test_speed_split_reports_every_stage(data):
+    ostog, images, _ = oracle(data)
+    sp = speed(ostog, images, warmup=1, repeats=3, size=(240, 320))
+    assert sp["object"] in ("bowl", "marker")
+    assert {"segment", "magnify", "embed", "grasps", "match", "transfer", "select", "total"} <= set(sp["median_ms"])
+    assert sp["median_ms"]["total"] >= sp["median_ms"]["transfer"] >= 0
+
+
+def test_table_vi_source_requests_and_report(data):
+    ostog, images, truths = oracle(data)
+    src = OSTOGSource(argparse.Namespace(workdir=None), ostog=ostog)
+    reqs = src.requests(images, 0, np.random.default_rng(0))
+    db = ostog.database
+    t = next(iter(truths.values()))
+    pres = src.presentations
+    # every (object in the image, task that applies): marker 13 tasks, bowl 13, frying pan 13 (-writing etc.)
+    want = sum(1 for c in ("marker", "bowl", "frying_pan") for task in db.tasks
+               if db.tasks[task].constraint.kind != "part" or db.tasks[task].constraint.affordance in db.objects[c].parts)
+    assert len(pres) == want
+    assert all(not p["matched"] and not p["detected"] for p in pres if p["object"] == DROPPED)
+    verdicts = {(p["object"], p["task"]): p["in_region"] for p in pres}
+    # the chosen grasp sits on the marker's grasp part: in the region of "grasp" tasks and of
+    # the whole object, outside that of "NOT grasp"
+    assert verdicts[("marker", "hammering")] and verdicts[("marker", "transport")]
+    assert not verdicts[("marker", "handover")]
+    # a bowl has no grasp part: its grasp is at its centre, which lies in its "contain" part,
+    # so outside the region of "pouring" (NOT contain) only
+    chosen = next(p for p in pres if p["object"] == "bowl" and p["task"] == "pouring")["grasp"]
+    kb = next(k for k, c in enumerate(t.categories) if c == "bowl" and t.masks[k][int(chosen[1]), int(chosen[0])])
+    assert t.affordance(kb, "contain")[int(chosen[1]), int(chosen[0])]
+    assert all(p["in_region"] == (p["task"] != "pouring") for p in pres if p["object"] == "bowl")
+    assert len(reqs) == sum(p["trial"] for p in pres) == sum(p["matched"] for p in pres)
+    bowl_ids = {int(t.ids[k]) for k, c in enumerate(t.categories) if c == "bowl"}
+    assert {r.target for r in reqs if r.info["task"] == "transport"} <= bowl_ids | {int(t.ids[t.categories.index("marker")])}
+    rows = [{"info": r.info, "skipped": "", "success": i % 2 == 0, "unstable": False,
+             "parts_grasp": [{"part": "handle", "affordances": ["grasp"]}, None]} for i, r in enumerate(reqs)]
+    text, summary = src.report(rows)
+    tot = summary["total"]
+    assert tot["presentations"] == want and tot["matched"] == len(reqs) and tot["trials"] == len(reqs)
+    assert tot["success"] == (len(reqs) + 1) // 2
+    # touched the grasp part: right for "grasp" and whole-object tasks, wrong for "NOT grasp"
+    kinds = summary["per_constraint_kind"]
+    assert kinds["part"]["task_part"] == kinds["part"]["trials"]
+    assert kinds["whole"]["task_part"] == kinds["whole"]["trials"]
+    not_grasp = sum(1 for r in reqs if db.tasks[r.info["task"]].constraint.affordance == "grasp"
+                    and db.tasks[r.info["task"]].constraint.kind == "not_part")
+    assert kinds["not_part"]["task_part"] == kinds["not_part"]["trials"] - not_grasp
+    assert "Table VI" in text and "total" in text
+
+
+def test_touched_task_part_rules():
+    from jaxtog.database import Constraint
+    row = {"skipped": "", "parts_grasp": [{"part": "blade", "affordances": ["cut"]}, None]}
+    assert touched_task_part(row, Constraint("part", "cut"))
+    assert not touched_task_part(row, Constraint("not_part", "cut"))
+    assert touched_task_part(row, Constraint("not_part", "grasp"))
+    assert touched_task_part(row, Constraint("whole"))
+    assert not touched_task_part({"skipped": "", "parts_grasp": [None, None]}, Constraint("whole"))
+    assert touched_task_part({"skipped": "too far"}, Constraint("whole")) is None
