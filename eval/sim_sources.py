@@ -241,3 +241,7 @@ class GSMRSource(GraspSource):
         if tot["unstable"]:
             lines.append(f"  ({tot['unstable']} detected trials had unstable worlds: counted as not successful)")
         return "\n".join(lines), {"per_category": cats, "total": tot}
+
+
+# OS-TOG (Table VI) lives in eval.sim_source_ostog; a lazy entry, so the two modules form no import cycle.
+GRASP_SOURCES["ostog"] = lambda args: __import__("eval.sim_source_ostog", fromlist=["_"]).OSTOGSource(args)
