@@ -54,7 +54,7 @@ _NOT_MJX_PHYSICS = {"geom_rgba", "geom_matid", "body_sameframe", "geom_sameframe
 
 
 def _mjx_field_names() -> frozenset[str]:
-    from mujoco import mjx
+    from sim.mjx_quiet import mjx
     return frozenset(f.name for f in dataclasses.fields(mjx.Model))
 
 
@@ -352,6 +352,25 @@ def stack_variants(variants: Sequence[Variant]) -> dict[str, np.ndarray]:
     return {f: np.stack([np.asarray(getattr(v.model, f)) for v in variants]).astype(
         real if getattr(variants[0].model, f).dtype.kind == "f" else getattr(variants[0].model, f).dtype)
         for f in BATCHED_FIELDS}
+
+
+# MJX reads ``geom_rbound`` of primitive geoms only to cull candidate pairs (the
+# ``max_geom_pairs`` pairs per collision function whose bounding spheres come closest are
+# kept; mujoco-mjx 3.17 collision_driver). Unused geom slots and parked objects get this
+# radius in the batched fields, so the cull drops their pairs first and the pairs it keeps
+# are the real geoms'. CPU MuJoCo compiles the variant's own file and never sees it.
+CULL_LAST_RBOUND = -1.0e3
+
+
+def culling_rbound(variant: Variant, index: "WorldIndex") -> np.ndarray:
+    """``[ngeom]`` the variant's ``geom_rbound`` with :data:`CULL_LAST_RBOUND` on every geom
+    of an unused geom slot or a parked object slot."""
+    rbound = np.asarray(variant.model.geom_rbound, np.float64).copy()
+    for g in np.nonzero(index.geom_object >= 0)[0]:
+        k, s = int(index.geom_object[g]), int(index.geom_slot[g])
+        if variant.objects[k] is None or variant.slot_parts[k][s] is None:
+            rbound[g] = CULL_LAST_RBOUND
+    return rbound
 
 
 def float_dtype() -> type:

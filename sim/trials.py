@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Any, Sequence
 
 import jax
@@ -38,10 +39,9 @@ import mujoco
 import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from mujoco import mjx
-
 from sim import gripper as gr
 from sim import trial_world as tw
+from sim.mjx_quiet import mjx
 
 # plan vector layout (one row per trial, float32; float64 under JAX_ENABLE_X64)
 PLAN_FIELDS = ("x", "y", "z_grasp", "z_pre", "yaw", "open_half")
@@ -336,6 +336,8 @@ def build_batch(variants: Sequence[tw.Variant], trials: Sequence[tuple[int, np.n
                 index: tw.WorldIndex) -> TrialBatch:
     """Trials given as ``(variant index, plan)`` -> a :class:`TrialBatch` (target = slot 0)."""
     stacked = tw.stack_variants(variants)
+    stacked["geom_rbound"] = np.stack([tw.culling_rbound(v, index) for v in variants]).astype(
+        stacked["geom_rbound"].dtype)
     vidx = np.asarray([v for v, _ in trials], np.int32)
     real = tw.float_dtype()
     plans = np.stack([np.asarray(p, real) for _, p in trials]) if trials else np.zeros((0, PLAN_SIZE), real)
@@ -344,6 +346,32 @@ def build_batch(variants: Sequence[tw.Variant], trials: Sequence[tuple[int, np.n
     qvel = np.stack([s[1] for s in states]) if states else np.zeros((0, index.nv), real)
     return TrialBatch({k: v[vidx] for k, v in stacked.items()}, qpos, qvel, plans,
                       np.zeros(len(trials), np.int32), vidx)
+
+
+COMPILE_CACHE_SUBDIR = "jax_cache"
+
+
+def use_compile_cache(path: str | os.PathLike | None = None) -> str:
+    """Turn on JAX's persistent compile cache for the trial jit; returns its folder.
+
+    One trial rollout compiles for tens of seconds (25 s on an H100, minutes on a
+    2-core CPU), so every :class:`TrialRunner` uses the cache by default. ``path`` wins;
+    else a folder the user chose (``JAX_COMPILATION_CACHE_DIR`` or ``jax.config``) is
+    kept; else ``$JAXTOG_CACHE/jax_cache`` (``~/.cache/jaxtog/jax_cache``).
+    """
+    from jax.experimental.compilation_cache import compilation_cache
+
+    from sim.default_data import cache_root
+    current = jax.config.jax_compilation_cache_dir
+    if path is None and current:
+        return str(current)
+    target = str(path if path is not None else cache_root() / COMPILE_CACHE_SUBDIR)
+    if target != current:
+        jax.config.update("jax_compilation_cache_dir", target)
+        # JAX decides once per process whether the cache is on, at the first compile:
+        # forget a decision taken before this call (it would keep the cache off).
+        compilation_cache.reset_cache()
+    return target
 
 
 def batch_mesh() -> Mesh:
@@ -357,7 +385,9 @@ class TrialRunner:
     def __init__(self, env: GraspTrialEnv, chunk: int = 1024, mesh: Mesh | None = None,
                  compiler_options: dict[str, Any] | None = None):
         """``compiler_options``: XLA options for the one jit, e.g. CPU tests pass
-        ``{"xla_backend_optimization_level": 0}`` (half the compile time, slower steps)."""
+        ``{"xla_backend_optimization_level": 0}`` (half the compile time, slower steps).
+        The compiled rollout goes to the persistent compile cache (:func:`use_compile_cache`)."""
+        use_compile_cache()
         self.env = env
         self.mesh = mesh or batch_mesh()
         ndev = self.mesh.devices.size
