@@ -312,12 +312,16 @@ def _container_axes(ga: GeomArray, geom_part: np.ndarray) -> list[tuple[np.ndarr
     boxes = np.nonzero(ga.types == BOX)[0]
     used = set()
     part = np.asarray(geom_part)
-    for i in boxes:
+    # close[a, b]: box b shares box a's centre and size, the test of np.allclose(x[b], x[a])
+    # (rtol 1e-5) for all pairs at once (sizes differ by sub-millimetre steps: see
+    # separate_coplanar_faces)
+    pos, size = ga.pos[boxes], ga.size[boxes]
+    close = ((np.abs(pos[None, :] - pos[:, None]) <= 1e-5 + 1e-5 * np.abs(pos[:, None])).all(-1)
+             & (np.abs(size[None, :] - size[:, None]) <= 5e-4 + 1e-5 * np.abs(size[:, None])).all(-1))
+    for a, i in enumerate(boxes):
         if i in used:
             continue
-        # (sizes differ by sub-millimetre steps: see separate_coplanar_faces)
-        same = [j for j in boxes if np.allclose(ga.pos[j], ga.pos[i], atol=1e-5)
-                and np.allclose(ga.size[j], ga.size[i], atol=5e-4)]
+        same = boxes[close[a]].tolist()
         used.update(same)
         if len(same) < 2 or abs(ga.rot[i][2, 2]) < 0.95:      # not a prism, or not upright
             continue
