@@ -7,7 +7,9 @@
 #       set (seed 1, 200 scenes); trains `quick` image-wise with SGD (the paper's recipe) and
 #       with AdamW for AB_STEPS steps each, from the same init and data order (the same
 #       schedule as a TOTAL_STEPS run, so the winner continues it exactly), and evaluates
-#       both on the SELECTION set (never the test set) at score 0.05 (and 0.9 with AB_EVAL_09=1).
+#       both on the SELECTION set (never the test set) at score 0.05 (and 0.9 with AB_EVAL_09=1);
+#       with AB_TEST=1 also on the test set at 0.9 and 0.05 (the headline is the recipe the
+#       selection set picks; the other's test figure is an ablation).
 #   bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
 #       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore), then
 #       Tables I/II on the TEST set at the protocol threshold (0.9) and at 0.05, and the
@@ -61,6 +63,10 @@ EOF
     stamp "trained $R"
     evaluate $WD $SEL "sel_${R}_005" 0.05     # (0.9 too, when the call has time: AB_EVAL_09=1)
     [ -n "${AB_EVAL_09:-}" ] && evaluate $WD $SEL "sel_${R}_09" 0.9
+    if [ -n "${AB_TEST:-}" ]; then             # the test set too, in case no later call comes
+      evaluate $WD $TEST "test_${R}_step${AB}_09" 0.9
+      evaluate $WD $TEST "test_${R}_step${AB}_005" 0.05
+    fi
     stamp "evaluated $R"
   done
 else
