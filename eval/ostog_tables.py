@@ -27,7 +27,8 @@ Speed (``--speed``): one 640 x 480 test scene, an (object, task) whose answer ne
 transfer; after ``--warmup`` calls, the median of ``--repeats`` calls of
 :meth:`~jaxtog.OSTOG.predict` per stage (each stage waited for with
 ``jax.block_until_ready``; the reference embeddings and AffCorrs' reference encoding are
-cached per object after the first call, so ``reference`` is then ~0).
+cached per object after the first call, so ``reference`` is then ~0; the scene's side,
+AffCorrs' target encoding included, is recomputed every call).
 """
 from __future__ import annotations
 
@@ -217,9 +218,16 @@ def speed(ostog, images: Sequence[td.ImageRecord], warmup: int = 3, repeats: int
     else:
         raise SystemExit(f"speed: no {size[1]}x{size[0]} test image with an object and a part task")
     task = tasks[0]
+    # The database side stays cached (references are encoded once); the scene side is
+    # recomputed every call, as for a new image.
+    forget = getattr(ostog.transfer, "forget_targets", lambda: None)
     for _ in range(warmup):
+        forget()
         ostog.predict(truth.image, c, task)
-    runs = [ostog.predict(truth.image, c, task).timings_ms for _ in range(repeats)]
+    runs = []
+    for _ in range(repeats):
+        forget()
+        runs.append(ostog.predict(truth.image, c, task).timings_ms)
     stages = list(dict.fromkeys(k for r in runs for k in r))
     med = {k: float(np.median([r.get(k, 0.0) for r in runs])) for k in stages}
     import jax

@@ -158,7 +158,7 @@ class OSTOGSource:
             ran = r is not None and not r["skipped"]
             vals = {"presentations": 1, "detected": p["detected"], "matched": p["matched"],
                     "with_grasp": p["matched"] and p["has_grasp"], "in_region": p["in_region"], "trials": ran,
-                    "success": ran and r["success"], "unstable": ran and r["unstable"],
+                    "success": ran and r["success"] and not r["unstable"], "unstable": ran and r["unstable"],
                     "task_part": ran and bool(touched_task_part(r, c))}
             p.update(success=bool(vals["success"]), task_part_touched=bool(vals["task_part"]))
             for table, name in ((per_obj, p["object"]), (per_kind, c.kind)):

@@ -183,31 +183,48 @@ class OSTOGResult:
 
 # ============================================================================ affordance transfer
 class PartTransfer:
-    """AffCorrs transfer of a reference part onto a target crop, the reference's
-    encoding (descriptors, part clusters) cached by ``key``.
+    """AffCorrs transfer of a reference part onto a target crop. The reference's encoding
+    (descriptors, part clusters) is cached by ``(key, angle)``, the target's (descriptors,
+    foreground/background clusters) by its pixels, so the parts of several tasks or
+    references transferred onto one segment encode it once.
 
     ``__call__(key, ref_image [S, S, 3], ref_object [S, S], ref_part [S, S], angle,
     target_image [T, T, 3], target_mask [T, T]) -> [T, T] float32`` P(part).
     """
 
-    def __init__(self, extractor: Any, config: Any = None, seed: int = 0, cache_size: int = 256):
+    def __init__(self, extractor: Any, config: Any = None, seed: int = 0, cache_size: int = 256,
+                 target_cache_size: int = 4):
         from jaxtog.models import affcorrs as ac
         self._ac = ac
         self.affcorrs = ac.AffCorrs(extractor, ac.AffCorrsConfig() if config is None else config, seed)
-        self._cache: dict[Any, dict] = {}
-        self.cache_size = cache_size
+        self._refs: dict[Any, dict] = {}
+        self._targets: dict[str, dict] = {}
+        self.cache_size, self.target_cache_size = cache_size, target_cache_size
+
+    def forget_targets(self) -> None:
+        """Drop the cached target encodings (timings of a new scene's transfer)."""
+        self._targets.clear()
+
+    @staticmethod
+    def _put(cache: dict, key, value, size: int) -> None:
+        if len(cache) >= size:
+            cache.pop(next(iter(cache)))
+        cache[key] = value
 
     def __call__(self, key, ref_image, ref_object, ref_part, angle: int, target_image, target_mask) -> np.ndarray:
         ac = self._ac
-        ref = self._cache.get((key, angle))
+        ref = self._refs.get((key, angle))
         if ref is None:
             ref = self.affcorrs.encode_reference(ref_image, ref_object, ref_part, poses=((int(angle), False),))
             ref = {k: v for k, v in ref.items() if k != "embed"}
-            if len(self._cache) >= self.cache_size:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[(key, angle)] = ref
-        tgt = self.affcorrs.encode_target(target_image, np.asarray(target_mask, bool))
-        prob = ac.transfer_onto_target(ref, ac.target_slice(tgt, 0), self.affcorrs.config)
+            self._put(self._refs, (key, angle), ref, self.cache_size)
+        target_mask = np.asarray(target_mask, bool)
+        tkey = hashlib.sha1(np.ascontiguousarray(target_image).tobytes() + np.packbits(target_mask).tobytes()).hexdigest()
+        tgt = self._targets.get(tkey)
+        if tgt is None:
+            tgt = ac.target_slice(self.affcorrs.encode_target(target_image, target_mask), 0)
+            self._put(self._targets, tkey, tgt, self.target_cache_size)
+        prob = ac.transfer_onto_target(ref, tgt, self.affcorrs.config)
         return ac.paste_back(np.asarray(prob[0]), target_image.shape[:2])
 
 

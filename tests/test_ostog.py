@@ -318,6 +318,8 @@ def test_real_affcorrs_transfers_the_part_onto_the_matched_object(database):
     assert _iou(res.task_region, parts[0]["grasp"]) > 0.6, _iou(res.task_region, parts[0]["grasp"])
     res = ostog.reason(scene, "hammer", "handover")
     assert _iou(res.task_region, parts[0]["pound"]) > 0.6, _iou(res.task_region, parts[0]["pound"])
+    # two reference regions encoded, the one target segment encoded once
+    assert len(ostog.transfer._refs) == 2 and len(ostog.transfer._targets) == 1
 
 
 def test_segment_round_trip_is_exact_where_nearest_is_not():

@@ -174,3 +174,24 @@ def test_touched_task_part_rules():
     assert touched_task_part(row, Constraint("whole"))
     assert not touched_task_part({"skipped": "", "parts_grasp": [None, None]}, Constraint("whole"))
     assert touched_task_part({"skipped": "too far"}, Constraint("whole")) is None
+
+
+@pytest.mark.slow
+def test_sim_trials_runs_the_ostog_source_in_cpu_mujoco(data, tmp_path, monkeypatch):
+    """``python -m eval.sim_trials --grasps ostog`` with the oracle pipeline: trials run in
+    CPU MuJoCo and the report counts them."""
+    import json
+    from eval import sim_sources, sim_trials
+    ostog, _, _ = oracle(data)
+    monkeypatch.setitem(sim_sources.GRASP_SOURCES, "ostog", lambda args: OSTOGSource(args, ostog=ostog))
+    rc = sim_trials.main(["--grasps", "ostog", "--data", str(data), "--split", "all", "--trials", "10",
+                          "--backend", "cpu", "--cpu-procs", "1", "--pictures", "0", "--out", str(tmp_path)])
+    assert rc in (0, None)
+    res = json.loads((tmp_path / "sim_trials_ostog.json").read_text())
+    tot, pres = res["summary"]["total"], res["summary"]["presentations"]
+    assert res["grasps"] == "ostog" and tot["presentations"] == 10 == len(pres)
+    ran = [r for r in res["trials"] if not r["skipped"]]
+    assert tot["trials"] == len(ran) == sum(p["matched"] for p in pres) > 0
+    assert tot["success"] == sum(r["success"] and not r["unstable"] for r in ran)
+    assert all("parts_grasp" in r for r in ran)
+    assert [p["success"] for p in pres if p["trial"]] == [r["success"] and not r["unstable"] for r in ran]
