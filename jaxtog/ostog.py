@@ -244,7 +244,7 @@ def segment_to_source(prob: np.ndarray, t: SegmentTransform) -> np.ndarray:
     """P(part) ``[size, size]`` on a segment -> ``[H, W] bool`` on the source image.
 
     Resampled bilinearly (centre-aligned, as the segment's pixels were made) before the
-    0.5 cut: :meth:`SegmentTransform.to_source`'s nearest resize shifts a mask by up to
+    cut ``P > 0.5`` (a tie is "not part", as :func:`jaxtog.models.affcorrs.part_mask`): :meth:`SegmentTransform.to_source`'s nearest resize shifts a mask by up to
     half a source pixel, which costs a small object 4-13 % IoU on the round trip
     (synthetic 320 x 240 scene: bowl 0.87, marker 0.93; bilinear: 1.00)."""
     x1, y1, x2, y2 = t.box
@@ -252,7 +252,7 @@ def segment_to_source(prob: np.ndarray, t: SegmentTransform) -> np.ndarray:
     rw, rh = t.resized
     crop = np.asarray(prob, np.float32)[oy:oy + rh, ox:ox + rw]
     out = np.zeros(t.source_shape, bool)
-    out[y1:y2, x1:x2] = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_LINEAR) >= 0.5
+    out[y1:y2, x1:x2] = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_LINEAR) > 0.5
     return out
 
 

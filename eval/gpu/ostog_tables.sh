@@ -1,45 +1,59 @@
 #!/usr/bin/env bash
 # OS-TOG on the GPU machine in one call (< 10 min), issue 13: Table V (affordance recognition
 # on synthetic test scenes), Table VI simulated (MJX) and the per-stage speed split.
-#   bash eval/gpu/ostog_tables.sh [RUN] [DATA] [IMAGES] [PRESENTATIONS] [SEG_THRESHOLD] [TRAIN_SECONDS]
-# RUN: folder holding the sub-model workdirs RUN/segmenter, RUN/matcher, RUN/grasp_detector
-#   (what eval/gpu/ostog_models.sh trains; default /tmp/ostog_models). A missing one is trained
-#   here for TRAIN_SECONDS (default 100) when its entry point exists (train.segmenter,
-#   train.grasp_detector, train.matcher), else the script stops and says which.
-# DATA: a sim.make_dataset folder at 640x480 (default /tmp/syn2000; built with 2000 scenes if
-#   absent); test scenes = its validation_0 split. IMAGES (default 60) test images for Table V,
-#   PRESENTATIONS (default 400) (image, object, task) presentations for Table VI.
-# SEG_THRESHOLD: segment confidence cut (default 0.5 for briefly trained models; OS-TOG's 0.9
-#   is the library default). Writes JSONs and logs to $OUT (or ./gpu_out).
+#   bash eval/gpu/ostog_tables.sh [IMAGES] [PRESENTATIONS] [SEG_THRESHOLD] [MATCHER_SECONDS] [PRESET]
+# Run it after eval/gpu/ostog_models.sh on the same warm machine: it reads that script's
+# dataset and workdirs (override with DATA, SEG_WD, GRASP_WD, MATCHER_WD):
+#   DATA=/tmp/ostog_syn1000  SEG_WD=/tmp/runs/ostog_segmenter_default
+#   GRASP_WD=/tmp/runs/ostog_grasp_detector_default
+#   MATCHER_WD=/tmp/runs/matcher_resnet50 (eval/gpu/oneshot.sh's) if it exists, else
+#   /tmp/runs/ostog_matcher, trained here on DATA for MATCHER_SECONDS (default 90).
+# A missing detector workdir is trained here for 100 s with its `default` config (a missing
+# dataset is rendered: 1000 scenes), which may not fit the 10 minutes: run ostog_models.sh first.
+# IMAGES (default 60) test images (validation_0) for Table V; PRESENTATIONS (default 400)
+# (image, object, task) presentations for Table VI. SEG_THRESHOLD: the segment confidence cut
+# (default 0.5 for these briefly trained models; the library default is OS-TOG's 0.9).
+# PRESET: AffCorrs preset of eval.umd_i (default synthetic_tuned). JSONs and logs -> $OUT.
 set -uo pipefail
-RUN=${1:-/tmp/ostog_models}; DATA=${2:-/tmp/syn2000}; IMAGES=${3:-60}; PRES=${4:-400}
-SEG=${5:-0.5}; TRAIN=${6:-100}
-OUT=${OUT:-gpu_out}; mkdir -p "$OUT" "$RUN"
+IMAGES=${1:-60}; PRES=${2:-400}; SEG=${3:-0.5}; MSEC=${4:-90}; PRESET=${5:-synthetic_tuned}
+DATA=${DATA:-/tmp/ostog_syn1000}
+SEG_WD=${SEG_WD:-/tmp/runs/ostog_segmenter_default}; GRASP_WD=${GRASP_WD:-/tmp/runs/ostog_grasp_detector_default}
+if [ -z "${MATCHER_WD:-}" ]; then
+  MATCHER_WD=/tmp/runs/ostog_matcher; [ -f /tmp/runs/matcher_resnet50/config.json ] && MATCHER_WD=/tmp/runs/matcher_resnet50
+fi
+OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-quiet() { grep -vE "cuda_timer|Delay kernel|warp|EGL" | tr '\r' '\n' | grep -vE "^\s+[0-9]+/[0-9]+ images"; }
+quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl|DeprecationWarning" | tr '\r' '\n' \
+          | grep -vE "^\s+[0-9]+/[0-9]+ images"; }
 t0=$(date +%s)
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null; git log --oneline -1
-[ -f "$DATA/COMPLETE" ] || python -m sim.make_dataset --out "$DATA" --scenes 2000 --seed 0 --workers 16 \
-    --no-progress 2>&1 | quiet | tail -3
-echo "[dataset $DATA at $(( $(date +%s) - t0 )) s]"
-train_if_missing() {   # NAME MODULE ARGS...
-  local name=$1 module=$2; shift 2
-  [ -f "$RUN/$name/config.json" ] && { echo "[$name: $RUN/$name]"; return 0; }
-  if ! python -c "import $module" 2>/dev/null; then
-    echo "STOP: no $RUN/$name workdir and no $module to train one (run eval/gpu/ostog_models.sh first)"; exit 3
+stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
+nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1
+git log -1 --format='commit %h %cd' 2>/dev/null
+[ -f "$DATA/COMPLETE" ] || python -m sim.make_dataset --out "$DATA" --scenes 1000 --seed 0 --workers 16 \
+    --no-progress 2>&1 | quiet | tail -2
+stamp "dataset $DATA"
+for pair in "segmenter:$SEG_WD" "grasp_detector:$GRASP_WD"; do
+  FAMILY=${pair%%:*}; WD=${pair#*:}
+  if [ ! -f "$WD/config.json" ]; then
+    python -m train.$FAMILY --config default --data "$DATA" --workdir "$WD" --steps 4000 \
+        --set train.max_train_seconds=100 --no-progress 2>&1 | quiet | tail -4
+    stamp "$FAMILY trained here (100 s; not found at $WD)"
   fi
-  python -m "$module" "$@" --data "$DATA" --workdir "$RUN/$name" --set train.max_train_seconds=$TRAIN \
-      2>&1 | quiet | tail -8
-  echo "[$name trained ${TRAIN}s at $(( $(date +%s) - t0 )) s]"
-}
-train_if_missing segmenter train.segmenter
-train_if_missing grasp_detector train.grasp_detector
-train_if_missing matcher train.matcher --config resnet50 --umd none
-MODELS="--segmenter $RUN/segmenter --matcher $RUN/matcher --grasp-detector $RUN/grasp_detector --segment-threshold $SEG"
+done
+if [ ! -f "$MATCHER_WD/config.json" ]; then
+  python -m train.matcher --config resnet50 --data "$DATA" --umd none --workdir "$MATCHER_WD" \
+      --set train.max_train_seconds=$MSEC --no-progress 2>&1 | quiet | tail -12
+  stamp "matcher trained here (${MSEC} s)"
+fi
+echo "sub-models: segmenter $SEG_WD, grasp detector $GRASP_WD, matcher $MATCHER_WD; segment threshold $SEG; AffCorrs $PRESET"
+MODELS="--segmenter $SEG_WD --matcher $MATCHER_WD --grasp-detector $GRASP_WD --segment-threshold $SEG --affcorrs-preset $PRESET"
 python -m eval.ostog_tables --data "$DATA" $MODELS --images "$IMAGES" --inter-refs 2 --speed \
     --out "$OUT/ostog_table_v.json" 2>&1 | quiet | tail -30
-echo "[table V + speed at $(( $(date +%s) - t0 )) s]"
-python -m eval.sim_trials --grasps ostog --workdir "$RUN" --score-threshold "$SEG" --data "$DATA" --trials "$PRES" --cpu-procs 16 \
-    --cross-check 64 --out "$OUT/ostog_sim" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -45
-echo "[table VI at $(( $(date +%s) - t0 )) s]"
+stamp "table V + speed"
+RUN=/tmp/runs/ostog_run; mkdir -p "$RUN"
+printf '{"segmenter": "%s", "matcher": "%s", "grasp_detector": "%s", "affcorrs_preset": "%s"}\n' \
+    "$SEG_WD" "$MATCHER_WD" "$GRASP_WD" "$PRESET" > "$RUN/ostog.json"
+python -m eval.sim_trials --grasps ostog --workdir "$RUN" --score-threshold "$SEG" --data "$DATA" \
+    --trials "$PRES" --cpu-procs 16 --cross-check 64 --out "$OUT/ostog_sim" 2>&1 | quiet | tail -45
+stamp "table VI"
