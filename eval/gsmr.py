@@ -396,6 +396,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Evaluate ``args.workdir``; writes the JSON and PNG, prints the tables, returns the summary."""
     from jaxtog.predict import GSMRPredictor
+    for flag, value, low in (("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
+                             ("--examples", args.examples, 0), ("--max-images", args.max_images, 1)):
+        if value is not None and value < low:
+            raise ConfigError(f"{flag} must be >= {low}, got {value}")
     cfg = workdirs.read_config(args.workdir)
     root = resolve_data_root(args.data, cfg)
     split_name = resolve_split_file(root, args.test_split, "validation", args.split)

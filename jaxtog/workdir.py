@@ -120,9 +120,10 @@ def checkpoint_dir(workdir: str | Path) -> Path:
 
 def checkpoint_manager(workdir: str | Path, keep: int | None = 3, create: bool = True):
     """An orbax CheckpointManager over ``WORKDIR/checkpoints`` (``keep`` newest steps;
-    ``create=False`` to read a folder that must already exist)."""
+    ``create=False`` to read a folder that must already exist). A writer (``create``)
+    removes the temporary folders of saves that a kill interrupted."""
     import orbax.checkpoint as ocp
-    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create)
+    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create, cleanup_tmp_directories=create)
     return ocp.CheckpointManager(checkpoint_dir(workdir), options=opts,
                                  item_handlers=ocp.StandardCheckpointHandler())
 

@@ -165,7 +165,12 @@ def create_state(init_fn: Callable[[jax.Array], Mapping[str, Any]], tx: optax.Gr
         params = variables.pop("params")
         return TrainState(step=jnp.zeros((), jnp.int32), params=params,
                           opt_state=tx.init(params), extra=variables)
-    return jax.jit(init, out_shardings=NamedSharding(mesh, P()))(rng)
+    jitted = jax.jit(init, out_shardings=NamedSharding(mesh, P()))
+    if mesh.devices.flat[0].platform == "cpu":
+        # Runs once: LLVM's optimisation costs more than it saves (tiny GSMR-CNN's init
+        # compiles in 8.5 s of CPU instead of ~30 s, to the same values).
+        return jitted.lower(rng).compile({"xla_backend_optimization_level": 0})(rng)
+    return jitted(rng)
 
 
 def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, schedule: optax.Schedule,
