@@ -41,6 +41,7 @@ import numpy as np
 from eval.sim_sources import GRASP_SOURCES, GroundTruthSource
 from sim import trial_data as td
 from sim import trials as tr
+from sim.trial_bench import group_config
 
 
 # --------------------------------------------------------------------------- running
@@ -73,8 +74,6 @@ def _chunk(n: int, batch: int, ndev: int, platform: str = "gpu") -> int:
     return max(ndev, min(c, batch))
 
 
-def group_config(cfg: tr.TrialConfig, group: td.TrialGroup) -> tr.TrialConfig:
-    return dataclasses.replace(cfg, layout=group.layout)
 
 
 def run_groups(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, backend: str, batch: int,
@@ -154,7 +153,11 @@ def cross_check(groups: Sequence[td.TrialGroup], outs: Sequence[dict | None], cf
         if k == 0:
             continue
         idx = np.sort(rng.choice(len(g.batch), k, replace=False))
-        cpu_out, rate = ct.run_cpu_trials(g.variants, g.batch.take(idx), group_config(cfg, g), processes=processes)
+        # only the worlds these trials use: every CPU process compiles each world it is given
+        part = g.batch.take(idx)
+        used, part.variant = np.unique(part.variant, return_inverse=True)
+        cpu_out, rate = ct.run_cpu_trials([g.variants[v] for v in used], part, group_config(cfg, g),
+                                          processes=processes)
         agree = ct.agreement({key: v[idx] for key, v in out.items()}, cpu_out)
         for d in agree["disagreements"]:
             d["trial"], d["group"] = int(idx[d["trial"]]), gi
@@ -225,11 +228,9 @@ def apply_overrides(cfg: tr.TrialConfig, items: Sequence[str]) -> tr.TrialConfig
     return cfg
 
 
-def enable_compile_cache(path: str | None) -> None:
-    import jax
-    path = path or os.path.join(os.environ.get("JAXTOG_CACHE", os.path.expanduser("~/.cache/jaxtog")), "jax")
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+def enable_compile_cache(path: str | None) -> str:
+    """``--compile-cache`` or :func:`sim.trials.use_compile_cache`'s default; returns the folder."""
+    return tr.use_compile_cache(path)
 
 
 def describe_trial(cfg: tr.TrialConfig) -> str:
@@ -256,6 +257,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="mjx: batched on the JAX devices; cpu: every trial in CPU MuJoCo; "
                          "auto: mjx when JAX sees an accelerator, else cpu")
     ap.add_argument("--batch", type=int, default=4096, help="trials per jit call")
+    ap.add_argument("--batch-sweep", default=None, metavar="N,N,...",
+                    help="--benchmark: time these batch sizes (default: --batch); the largest is also "
+                         "timed grouped by layout")
     ap.add_argument("--layout-groups", type=int, default=None,
                     help="compiled slot layouts at most (trials grouped by the slots their worlds need); "
                          "1 = every world padded to the largest; default: see default_layout_groups")
@@ -264,10 +268,17 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--pictures", type=int, default=3, help="successes and failures drawn")
     ap.add_argument("--out", default="runs/sim_trials")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--compile-cache", default=None)
+    ap.add_argument("--compile-cache", default=None,
+                    help="persistent XLA compile cache folder (default: JAX_COMPILATION_CACHE_DIR if set, "
+                         "else $JAXTOG_CACHE/jax_cache, i.e. ~/.cache/jaxtog/jax_cache)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a TrialConfig field (physics.iterations=4, gripper.grip_force=20, ...)")
     ap.add_argument("--benchmark", action="store_true", help="MJX vs all-core CPU MuJoCo trials/s")
+    ap.add_argument("--baseline-set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="--benchmark: also run the trial configuration with these overrides on the same "
+                         "trials (e.g. the settings before a change), side by side")
+    ap.add_argument("--profile-step", action="store_true",
+                    help="--benchmark: time one batched step and its MJX stages")
     ap.add_argument("--cpu-trials", type=int, default=None,
                     help="--benchmark: trials for the CPU figure (default 48 per core)")
     return ap.parse_args(argv)
@@ -286,7 +297,13 @@ def default_layout_groups(backend: str) -> int:
     return 1 if backend == "mjx" and jax.default_backend() != "cpu" else 4
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
+def main(argv: Sequence[str] | None = None) -> int:
+    run(argv)
+    return 0
+
+
+def run(argv: Sequence[str] | None = None) -> dict:
+    """The command's work; returns its result (the JSON written to ``--out``)."""
     args = parse_args(argv)
     enable_compile_cache(args.compile_cache)
     if args.benchmark:
@@ -346,60 +363,86 @@ def main(argv: Sequence[str] | None = None) -> dict:
     return result
 
 
+def _batch_sizes(text: str | int) -> list[int]:
+    try:
+        sizes = [int(b) for b in str(text).split(",") if b.strip()]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise SystemExit(f"--batch-sweep: positive trial counts, comma separated; got {text!r}")
+    return sizes
+
+
 def benchmark(args: argparse.Namespace) -> dict:
-    """MJX trials/s at ``--batch`` (compile excluded), one padded layout and grouped by
-    layout (``--layout-groups``), vs CPU MuJoCo on all cores, same trials."""
+    """MJX trials/s at each ``--batch`` size (compile excluded) in one padded layout, and
+    at the largest size grouped by layout (``--layout-groups``), vs CPU MuJoCo on all
+    cores with the same trials and the same verdict; ``--baseline-set`` runs a second
+    trial configuration on the same trials (the settings before a change) beside it."""
     import jax
+    from sim import trial_bench as tb
     rng = np.random.default_rng(args.seed)
     root = Path(args.data) if args.data else default_data_root(args.scenes)
     images = td.discover_images(root, None if args.split == "all" else args.split)
-    requests = GroundTruthSource(args).requests(images, 0, rng)
-    if not requests:
+    pool = GroundTruthSource(args).requests(images, 0, rng)
+    if not pool:
         raise SystemExit(f"{root}: no ground-truth grasps to benchmark with")
-    requests = [requests[i] for i in rng.choice(len(requests), args.batch, replace=len(requests) < args.batch)]
-    cfg = apply_overrides(tr.default_config(), args.set)
-    builder = td.TrialBuilder(cfg)
-    ndev = len(jax.local_devices())
-    runs = {}
+    sizes = _batch_sizes(args.batch_sweep or args.batch)
+    # one draw: every batch size takes the first trials of it, so a smaller batch is a subset
+    order = rng.choice(len(pool), max(sizes), replace=len(pool) < max(sizes))
+    configs = {"new": apply_overrides(tr.default_config(), args.set)}
+    if args.baseline_set:
+        configs["baseline"] = apply_overrides(tr.default_config(), args.baseline_set)
+    on_cpu = jax.default_backend() == "cpu"
+    cache_dir = tr.use_compile_cache(args.compile_cache)
+    cached_before = _count_files(cache_dir)
     k_groups = 4 if args.layout_groups is None else args.layout_groups
-    modes = [("one layout", 1)] + ([(f"<= {k_groups} layouts", k_groups)] if k_groups > 1 else [])
-    for name, k in modes:
-        groups = builder.build_groups(requests, k)
-        if all(g.batch is None for g in groups):
-            raise SystemExit("every benchmark request was skipped: " + groups[0].records[0].skipped)
-        runs[name] = (groups, *_time_groups(groups, cfg, ndev))
-    print(describe_trial(cfg))
-    for name, (groups, rate, first, outs) in runs.items():
-        print(f"MJX, {name} ({describe_groups(groups)}): {rate:,.0f} trials/s "
-              f"(compile + first calls {first:.0f} s)")
-    best = max(runs, key=lambda k: runs[k][1])
-    groups, gpu_rate, t_first, outs = runs[best]
     procs = args.cpu_procs if args.cpu_procs is not None else (os.cpu_count() or 1)
     n_cpu = args.cpu_trials or 48 * max(procs, 1)
-    agree = cross_check(groups, outs, cfg, n_cpu, rng, procs)
-    cpu_rate = agree["cpu_trials_per_s"]
+    runs = []
+    for cname, cfg in configs.items():
+        print(f"[{cname}] {describe_trial(cfg)}", flush=True)
+        builder = td.TrialBuilder(cfg)
+        modes = [(b, 1) for b in (sizes if cname == "new" else sizes[:1])]
+        if cname == "new" and k_groups > 1:
+            modes.append((max(sizes), k_groups))
+        for b, k in modes:
+            groups = builder.build_groups([pool[i] for i in order[:b]], k)
+            if all(g.batch is None for g in groups):
+                raise SystemExit("every benchmark request was skipped: " + groups[0].records[0].skipped)
+            t = tb.time_groups(groups, cfg, max_chunk=CPU_MAX_CHUNK if on_cpu else None)
+            run = {"config": cname, "batch": b, "layouts": k, "groups": groups, "cfg": cfg, **t}
+            runs.append(run)
+            print(f"  MJX, batch {b:,}, {describe_groups(groups)}: {t['trials_per_s']:,.0f} trials/s "
+                  f"(compile + first call {t['first_call_s']:.1f} s)", flush=True)
+    rows = {}
+    for cname, cfg in configs.items():
+        mine = [r for r in runs if r["config"] == cname]
+        best = max(mine, key=lambda r: r["trials_per_s"])
+        agree = cross_check(best["groups"], best["outs"], cfg, n_cpu, np.random.default_rng(args.seed + 1), procs)
+        outs = [o for o in best["outs"] if o is not None]
+        success = np.concatenate([o["success"][~o["unstable"]] for o in outs])
+        rows[cname] = {
+            "trial": describe_trial(cfg), "set": list(args.set if cname == "new" else args.baseline_set),
+            "mjx_trials_per_s": best["trials_per_s"], "best_batch": best["batch"], "best_layouts": best["layouts"],
+            "mjx_compile_and_first_call_s": mine[0]["first_call_s"],
+            "mjx_by_run": [{"batch": r["batch"], "layouts": r["layouts"], "trials_per_s": r["trials_per_s"],
+                            "first_call_s": r["first_call_s"], "groups": describe_groups(r["groups"])} for r in mine],
+            "cpu_trials_per_s": agree["cpu_trials_per_s"], "cpu_processes": procs, "cpu_trials": agree["trials"],
+            "ratio": best["trials_per_s"] / agree["cpu_trials_per_s"], "agreement": agree["agreement"],
+            "disagreements": agree["disagreements"][:20],
+            "success_rate_mjx": float(np.mean(success)) if len(success) else None,
+            "unstable_mjx": int(sum(o["unstable"].sum() for o in outs)), "trials_mjx": int(sum(len(o["success"]) for o in outs)),
+            "collision_pairs": tb.collision_pairs(best["groups"][0].variants[0].model)}
+    profile = None
+    if args.profile_step:
+        first = next(r for r in runs if r["config"] == "new" and r["layouts"] == 1)
+        g = next(g for g in first["groups"] if g.batch is not None)
+        profile = {"batch": len(g.batch), "ms": tb.step_profile(g, first["cfg"])}
     dev = jax.local_devices()[0]
-    success = np.concatenate([o["success"][~o["unstable"]] for o in outs if o is not None])
-    unstable = int(sum(o["unstable"].sum() for o in outs if o is not None))
-    n = sum(len(g.batch) for g in groups if g.batch is not None)
-    summary = {
-        "device": f"{ndev} x {getattr(dev, 'device_kind', dev.platform)}", "batch": n,
-        "mjx_trials_per_s": gpu_rate, "mjx_compile_and_first_call_s": t_first,
-        "mjx_by_layouts": {k: {"trials_per_s": v[1], "groups": describe_groups(v[0])} for k, v in runs.items()},
-        "mjx_used": best, "cpu_trials_per_s": cpu_rate, "cpu_processes": procs, "cpu_trials": agree["trials"],
-        "ratio": gpu_rate / cpu_rate, "agreement": agree["agreement"],
-        "disagreements": agree["disagreements"][:20], "trial": describe_trial(cfg),
-        "layouts": [dataclasses.asdict(g.layout) for g in groups], "worlds": sum(len(g.variants) for g in groups),
-        "success_rate_mjx": float(np.mean(success)) if len(success) else None,
-        "unstable_mjx": unstable, "data": str(root)}
-    if len(runs) > 1:
-        rates = [v[1] for v in runs.values()]
-        summary["layout_grouping_speedup"] = rates[1] / rates[0]
-        print(f"layout grouping: {rates[1] / rates[0]:.2f}x the one-layout rate, same trials")
-    print(f"CPU MuJoCo, {procs} processes: {cpu_rate:,.0f} trials/s on {agree['trials']} of the same trials")
-    print(f"ratio MJX ({best}) / CPU: {gpu_rate / cpu_rate:.1f}x; MJX-CPU agreement {100 * agree['agreement']:.1f} % "
-          f"({len(agree['disagreements'])} differ); MJX success {100 * (summary['success_rate_mjx'] or 0):.1f} %, "
-          f"unstable {unstable}")
+    summary = {"device": f"{len(jax.local_devices())} x {getattr(dev, 'device_kind', dev.platform)}",
+               "data": str(root), "compile_cache": cache_dir, "compile_cache_files_before": cached_before,
+               "runs": rows, "step_profile_ms": profile}
+    print(benchmark_table(summary))
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     (outdir / "sim_benchmark.json").write_text(json.dumps(_jsonable(summary), indent=1))
@@ -407,36 +450,45 @@ def benchmark(args: argparse.Namespace) -> dict:
     return summary
 
 
-def _time_groups(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, ndev: int
-                 ) -> tuple[float, float, list[dict | None]]:
-    """(trials/s over all groups -- each group one full on-device chunk, the best of two
-    timed calls after a first call that compiles; the compile and first calls' seconds;
-    the outcomes)."""
-    import jax
-    best, first, outs = 0.0, 0.0, []
-    total = 0
-    for g in groups:
-        if g.batch is None:
-            outs.append(None)
-            continue
-        if jax.default_backend() == "cpu" and len(g.batch) > CPU_MAX_CHUNK:
-            raise SystemExit(f"--benchmark on the CPU backend: a group of {len(g.batch)} trials is over "
-                             f"{CPU_MAX_CHUNK} per call (see CPU_MAX_CHUNK); use a smaller --batch")
-        env = tr.GraspTrialEnv(g.variants[0].model, group_config(cfg, g))
-        runner = tr.TrialRunner(env, chunk=len(g.batch))
-        tree = runner.put(g.batch)
-        t0 = time.perf_counter()
-        jax.block_until_ready(runner.run_device(tree))
-        first += time.perf_counter() - t0
-        times = []
-        for _ in range(2):
-            t0 = time.perf_counter()
-            res = jax.block_until_ready(runner.run_device(tree))
-            times.append(time.perf_counter() - t0)
-        best += min(times)
-        total += len(g.batch)
-        outs.append({k: np.asarray(v)[:len(g.batch)] for k, v in jax.device_get(res).items()})
-    return total / best, first, outs
+def benchmark_table(summary: dict) -> str:
+    """The issue's target table (one column per configuration) and the step profile."""
+    runs = summary["runs"]
+    names = list(runs)
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f} %"
+    lines = [f"MJX trial benchmark on {summary['device']} (compile cache {summary['compile_cache']}, "
+             f"{summary['compile_cache_files_before']} files before this run)",
+             "| | " + " | ".join(names) + " | target |", "|---|" + "---|" * (len(names) + 1)]
+    rows = [("MJX trials/s (ground-truth trials of the data)",
+             lambda r: f"{r['mjx_trials_per_s']:,.0f} (batch {r['best_batch']:,}, {r['best_layouts']} layout(s))",
+             ">= 10,000"),
+            ("CPU MuJoCo trials/s, same trials", lambda r: f"{r['cpu_trials_per_s']:,.0f} ({r['cpu_processes']} "
+                                                          f"processes, {r['cpu_trials']} trials)", ""),
+            ("ratio MJX / CPU MuJoCo", lambda r: f"{r['ratio']:.1f}x", ">= 10x"),
+            ("MJX label quality (stable GT trials that lift)",
+             lambda r: f"{pct(r['success_rate_mjx'])} ({r['unstable_mjx']} of {r['trials_mjx']:,} unstable)", ">= 95 %"),
+            ("MJX-CPU agreement", lambda r: pct(r["agreement"]), ">= 95 %"),
+            ("compile + first call", lambda r: f"{r['mjx_compile_and_first_call_s']:.1f} s", "report"),
+            ("candidate geom pairs / contact rows", lambda r: f"{r['collision_pairs']['pairs']} / "
+             + ", ".join(f"{n} of condim {c}" for c, n in r["collision_pairs"]["contacts"].items()), "")]
+    for label, fn, target in rows:
+        lines.append(f"| {label} | " + " | ".join(fn(runs[n]) for n in names) + f" | {target} |")
+    for n in names:
+        lines.append(f"[{n}] {runs[n]['trial']}" + (f"; --set {' '.join(runs[n]['set'])}" if runs[n]["set"] else ""))
+        for r in runs[n]["mjx_by_run"]:
+            lines.append(f"    batch {r['batch']:,}, {r['layouts']} layout(s): {r['trials_per_s']:,.0f} trials/s, "
+                         f"first call {r['first_call_s']:.1f} s ({r['groups']})")
+    prof = summary.get("step_profile_ms")
+    if prof:
+        ms = prof["ms"]
+        parts = [k for k in ms if k != "step"]
+        lines.append(f"one step of {prof['batch']:,} worlds: {ms['step']:.2f} ms; stages (each its own jit): "
+                     + ", ".join(f"{k} {ms[k]:.2f} ms ({100 * ms[k] / ms['step']:.0f} %)" for k in parts))
+    return "\n".join(lines)
+
+
+def _count_files(path: str) -> int:
+    p = Path(path)
+    return sum(1 for f in p.rglob("*") if f.is_file()) if p.is_dir() else 0
 
 
 def _jsonable(x: Any) -> Any:
@@ -454,4 +506,4 @@ def _jsonable(x: Any) -> Any:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main())

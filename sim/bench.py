@@ -74,7 +74,22 @@ def benchmark(cfg: md.DatasetConfig, workers) -> list[dict]:
               f"{r['grasps_per_image']:.0f} grasps per image)\n"
               f"      per-scene ms, wall: {st}\n      per-scene ms, CPU:  {cp} "
               f"(total {sum(r['stage_cpu_ms'].values()):.0f})", flush=True)
+    print(target_table(results))
     return results
+
+
+def target_table(results: list[dict]) -> str:
+    """Issue 16's rows: labelled scenes/s and images/s at the most workers, and the
+    per-scene CPU cost of one process by stage (the part that bounds the rate)."""
+    one = next(r for r in results if r["workers"] == 1)
+    best = max(results, key=lambda r: r["scenes_per_s"])
+    cpu = one["stage_cpu_ms"]
+    return "\n".join([
+        "| | measured | target |", "|---|---|---|",
+        f"| labelled scenes/s, `python -m sim.bench` ({best['workers']} workers) | {best['scenes_per_s']:.1f} | >= 150 |",
+        f"| images/s | {best['images_per_s']:.1f} | |",
+        f"| per-scene CPU, one process | {sum(cpu.values()):.0f} ms (" + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
+        + ") | < ~100 ms |"])
 
 
 def main(argv=None) -> int:

@@ -32,15 +32,16 @@ def _box(name, half, pos, mass):
     return tw.TrialObject(name, "box", pos, (1.0, 0.0, 0.0, 0.0), (prim,))
 
 
-def _batch():
-    """The 6 trials of the module docstring: (variants, batch, env)."""
+def _batch(cfg: tr.TrialConfig = CFG):
+    """The 6 trials of the module docstring: (variants, batch, env); ``cfg`` may hold
+    another slot layout or physics (tests/test_sim_trial_speed.py)."""
     box = _box("box", (0.025, 0.03, 0.03), (0.05, -0.02, 0.03), 0.15)
     bar = _box("bar", (0.12, 0.01, 0.01), (0.0, 0.1, 0.01), 0.07)
-    variants = [tw.compile_variant([o], 0.0, LAYOUT, CFG.gripper, CFG.physics) for o in (box, bar)]
+    variants = [tw.compile_variant([o], 0.0, cfg.layout, cfg.gripper, cfg.physics) for o in (box, bar)]
     top_box, top_bar = tw.object_top_z(box), tw.object_top_z(bar)
 
     def plan(v, x, y, z, angle, opening, top):
-        return (v, tr.make_plan(tr.GraspCommand((x, y, z), angle, opening), 0.0, top, CFG))
+        return (v, tr.make_plan(tr.GraspCommand((x, y, z), angle, opening), 0.0, top, cfg))
 
     specs = [plan(0, 0.05, -0.02, top_box, math.pi / 2, 0.06, top_box),        # across y (6 cm)
              plan(0, 0.15, -0.02, top_box, math.pi / 2, 0.06, top_box),        # 10 cm off in x
@@ -48,7 +49,7 @@ def _batch():
              plan(1, 0.0, 0.1, top_bar, 0.0, 0.24, top_bar),                   # along it: 90 deg
              plan(0, 0.05, -0.02, top_box, math.pi / 2, 0.06, top_box),
              plan(0, 0.05, -0.02, top_box, math.pi / 2, 0.06, top_box)]
-    env = tr.GraspTrialEnv(variants[0].model, CFG)
+    env = tr.GraspTrialEnv(variants[0].model, cfg)
     batch = tr.build_batch(variants, specs, env.index)
     dof = env.index.object_dof[0]
     batch.qvel[4, dof + 2] = np.nan                      # a NaN in the world

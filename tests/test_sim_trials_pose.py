@@ -187,7 +187,7 @@ def test_cpu_backend_runs_the_whole_command_without_mjx(dataset, tmp_path):
     """--backend cpu: every trial in CPU MuJoCo, the same report and JSON as MJX mode."""
     import json
     from eval import sim_trials as st
-    res = st.main(["--backend", "cpu", "--data", str(dataset), "--split", "all", "--trials", "4",
+    res = st.run(["--backend", "cpu", "--data", str(dataset), "--split", "all", "--trials", "4",
                    "--cpu-procs", "1", "--pictures", "0", "--out", str(tmp_path)])
     assert res["backend"] == "cpu" and res["cross_check"] is None
     ran = [r for r in res["trials"] if not r["skipped"]]
@@ -248,3 +248,39 @@ def test_layout_groups_default_one_on_an_accelerator_four_on_the_cpu(monkeypatch
     assert st.default_layout_groups("mjx") == 4 and st.default_layout_groups("cpu") == 4   # JAX CPU here
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert st.default_layout_groups("mjx") == 1 and st.default_layout_groups("cpu") == 4
+
+
+def test_benchmark_runs_both_configurations_on_the_same_trials(dataset, tmp_path, monkeypatch, capsys):
+    """--benchmark with a baseline: each configuration is timed (MJX timing replaced by a
+    stub here: its compile is minutes on this CPU) and cross-checked in CPU MuJoCo on the
+    same trials; the table has a column per configuration."""
+    from eval import sim_trials as st
+    from sim import trial_bench as tb
+    seen = []
+
+    def fake_time_groups(groups, cfg, repeats=2, max_chunk=None):
+        seen.append((cfg.hold_s, [g.layout for g in groups], sum(len(g.batch) for g in groups if g.batch)))
+        outs = [None if g.batch is None else
+                {"success": np.ones(len(g.batch), bool), "unstable": np.zeros(len(g.batch), bool),
+                 "lift": np.full(len(g.batch), 0.2), "rise": np.full(len(g.batch), 0.2),
+                 "max_speed": np.ones(len(g.batch)), "touch_grasp": np.zeros((len(g.batch), 2), np.int32),
+                 "touch_end": np.zeros((len(g.batch), 2), np.int32)} for g in groups]
+        return {"trials_per_s": 1000.0, "first_call_s": 2.0, "seconds": 0.1, "outs": outs}
+
+    monkeypatch.setattr(tb, "time_groups", fake_time_groups)
+    res = st.benchmark(st.parse_args(["--benchmark", "--data", str(dataset), "--split", "all", "--batch", "6",
+                                      "--batch-sweep", "4,6", "--layout-groups", "2", "--cpu-procs", "0",
+                                      "--cpu-trials", "2", "--baseline-set", "hold_s=0.2", "--set", "hold_s=0.1",
+                                      "--out", str(tmp_path), "--compile-cache", str(tmp_path / "cache")]))
+    # new: batch 4 and 6 in one layout, then 6 grouped; baseline: the first size only
+    # (a request whose target rests on another object is skipped: counts may fall short)
+    assert [h for h, _, _ in seen] == [0.1, 0.1, 0.1, 0.2]
+    assert seen[0][2] == seen[3][2] <= 4 < seen[1][2] == seen[2][2] <= 6
+    assert len(seen[0][1]) == 1 and len(seen[2][1]) <= 2
+    new, base = res["runs"]["new"], res["runs"]["baseline"]
+    assert new["cpu_trials"] == 2 and base["cpu_trials"] == 2
+    assert new["ratio"] == pytest.approx(1000.0 / new["cpu_trials_per_s"])
+    assert 0.0 <= new["agreement"] <= 1.0 and new["success_rate_mjx"] == 1.0
+    text = capsys.readouterr().out
+    assert "| ratio MJX / CPU MuJoCo |" in text and "| new | baseline | target |" in text
+    assert (tmp_path / "sim_benchmark.json").is_file()

@@ -7,6 +7,12 @@
 #       label quality of N ground-truth grasps, then MJX vs 16-core CPU MuJoCo trials/s
 #   bash eval/gpu/sim_trials.sh bench [SCENES] [BENCH_BATCH]
 #       only the benchmark (its JSON also holds the MJX success of the ground-truth trials)
+#   bash eval/gpu/sim_trials.sh speed [SCENES] [BATCHES] [WORKERS]
+#       issue 16 in one call (< 10 min): renders the dataset (its wall time = scenes/s of
+#       make_dataset), `python -m sim.bench` (1 worker and WORKERS, default 16,24: per-scene
+#       CPU by stage), then `python -m eval.sim_trials --benchmark` at BATCHES (default
+#       8192,32768; the largest also grouped by layout) with the settings before this work
+#       (--baseline-set, batch 8192) side by side on the same trials, and a one-step profile
 # Writes JSONs, pictures and logs to $OUT (or ./gpu_out).
 set -uo pipefail
 MODE=${1:-gt}; SCENES=${2:-2000}
@@ -29,6 +35,16 @@ if [ "$MODE" = gsmr ]; then
   python -m eval.sim_trials --grasps gsmr --workdir "$WD" --data "$DATA" --trials "$PRES" $THR \
       --cpu-procs 16 --out "$OUT/gsmr" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -45
   echo "[table III done at $(( $(date +%s) - t0 )) s]"
+elif [ "$MODE" = speed ]; then
+  BATCHES=${3:-8192,32768}; WORKERS=${4:-16,24}
+  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null; nproc
+  python -m sim.bench --scenes 200 --workers "$WORKERS" 2>&1 | quiet | tail -20
+  echo "[sim.bench done at $(( $(date +%s) - t0 )) s]"
+  # before = the trial settings of the H100 run of 2026-12-13 (4,533 trials/s at 8192)
+  python -m eval.sim_trials --benchmark --data "$DATA" --batch 8192 --batch-sweep "$BATCHES" \
+      --baseline-set physics.max_geom_pairs=-1 --baseline-set hold_s=0.2 --profile-step \
+      --cpu-procs 16 --out "$OUT/speed" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -40
+  echo "[trial benchmark done at $(( $(date +%s) - t0 )) s]"
 elif [ "$MODE" = bench ]; then
   python -m eval.sim_trials --benchmark --data "$DATA" --batch "${3:-8192}" --cpu-procs 16 --out "$OUT/bench" \
       --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -12
