@@ -77,7 +77,7 @@ def draw_result(image: np.ndarray, res, min_side: int = 320) -> np.ndarray:
         p3 = _panel(base, PANEL_TITLES[2], "no region")
     c = res.candidates
     p4 = _panel(viz.draw_grasps(base, scaled(c.grasps)), PANEL_TITLES[3], f"{len(c)} candidates")
-    inside = c.take(res.in_region)
+    inside = res.in_region_candidates
     faint = (viz.overlay_masks(base, up(res.task_region)[None], [REGION_COLOR], alpha=0.3)
              if res.task_region is not None else base)
     p5 = _panel(viz.draw_grasps(faint, scaled(inside.grasps)), PANEL_TITLES[4], f"{len(inside)} in the region")

@@ -133,7 +133,8 @@ class OSTOGResult:
         each turned reference to the matched segment, :data:`ROTATIONS` order).
       constraint: the task's constraint text; ``reference_region [h, w] bool`` the region
         on the reference image; ``task_region [H, W] bool`` on the scene (None before it).
-      candidates: every grasp candidate above the threshold; ``in_region [G] bool``.
+      candidates: every grasp candidate above the threshold, by score; ``in_region [G]
+        bool`` (:attr:`in_region_candidates` the ones inside).
       timings_ms: per stage (the scene's and this question's), and ``total``.
     """
 
@@ -155,6 +156,11 @@ class OSTOGResult:
     timings_ms: dict[str, float]
     dropped: dict[str, int]
     message: str = ""
+
+    @property
+    def in_region_candidates(self) -> GraspCandidates:
+        """The candidates whose centre lies in the task region, by score."""
+        return self.candidates.take(self.in_region)
 
     def summary(self) -> str:
         """A few lines for a terminal."""
@@ -369,6 +375,9 @@ class OSTOG:
         crops = np.stack(crops) if crops else np.zeros((0, s, s, 3), np.uint8)
         times["magnify"] = (time.perf_counter() - t0) * 1e3
         emb, times["embed"] = _timed(self._embed_padded, self.embed, crops)
+        if not np.isfinite(emb).all():
+            raise FloatingPointError(f"the matcher returned non-finite embeddings for "
+                                     f"{int((~np.isfinite(emb).all(1)).sum())} of {len(emb)} segments")
         g, times["grasps"] = _timed(self.detect_grasps, image)
         ng = int(g["num_valid"])
         gs = np.asarray(g["scores"], np.float32)[:ng]
@@ -398,6 +407,9 @@ class OSTOG:
             seg, seg_mask, _ = magnified_segment(image, obj.mask, self.segment_size)
             turned = np.stack([_rotate(seg, seg_mask, a) for a in ROTATIONS])
             emb = self._embed_padded(self.embed_reference, turned)
+            if not np.isfinite(emb).all():
+                raise FloatingPointError(f"the matcher returned non-finite embeddings for the reference of "
+                                         f"{object_name!r}")
             crop, mask, t = magnified_segment(image, obj.mask, self.transfer_size)
             self._references[object_name] = _Reference(emb, crop, mask, t)
         return self._references[object_name]
@@ -430,10 +442,12 @@ class OSTOG:
         if np.array_equal(ref_region, obj.mask):
             return seg_mask.copy()
         ref = self.reference(object_name)
-        part = into_segment(ref_region, ref.transform)
+        part = into_segment(ref_region, ref.transform) & ref.mask
+        if not part.any():     # e.g. "NOT a" where a covers the whole reference: nothing to transfer
+            return np.zeros_like(seg_mask)
         crop, crop_mask, t = magnified_segment(scene.image, seg_mask, self.transfer_size)
         key = (object_name, hashlib.sha1(np.packbits(ref_region).tobytes()).hexdigest())
-        prob = self.transfer(key, ref.crop, ref.mask, part & ref.mask, int(angle), crop, crop_mask)
+        prob = self.transfer(key, ref.crop, ref.mask, part, int(angle), crop, crop_mask)
         prob = np.asarray(prob, np.float32)
         if prob.shape != crop_mask.shape:
             raise ValueError(f"transfer returned {prob.shape} for a {crop_mask.shape} crop")
@@ -488,6 +502,9 @@ class OSTOG:
                 res.status = "no_grasp_in_region"
                 res.message = (f"none of {len(scene.candidates)} grasp candidates has its centre in the "
                                f"{int(region.sum())}-pixel task region")
+                if not ref_region.any() or not region.any():
+                    res.message = (f"the task region is empty (reference region {res.constraint or 'whole'!r} of "
+                                   f"{object_name!r}: {int(ref_region.sum())} px)")
             times["select"] = (time.perf_counter() - t0) * 1e3
         times["total"] = sum(v for k, v in times.items() if k != "total")
         return res

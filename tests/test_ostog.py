@@ -55,7 +55,13 @@ def database(tmp_path_factory):
     """A user's own database: photos of any size, object and part masks, their tasks."""
     root = tmp_path_factory.mktemp("userdb")
     objects = []
-    for name, (img, obj, parts) in {"hammer": _hammer_reference(), "cup": _cup_reference()}.items():
+    ball = np.zeros((40, 44), np.uint8)
+    cv2.circle(ball, (22, 20), 15, 1, -1)
+    ball_img = np.full((40, 44, 3), 230, np.uint8)
+    ball_img[ball > 0] = (200, 200, 40)
+    refs = {"hammer": _hammer_reference(), "cup": _cup_reference(),
+            "ball": (ball_img, ball > 0, {"grasp": ball > 0})}      # all grasp: "NOT grasp" is empty
+    for name, (img, obj, parts) in refs.items():
         _write_png(root / f"{name}.jpg" if name == "cup" else root / f"{name}.png", img)
         _write_png(root / f"{name}_mask.png", obj)
         affs = []
@@ -225,6 +231,7 @@ def test_in_region_flags_and_the_threshold(database):
     # candidates come sorted by score: 0.99 (table), 0.9 (head), 0.8 (handle), 0.7 (cup)
     np.testing.assert_allclose(res.candidates.scores, [0.99, 0.9, 0.8, 0.7], rtol=1e-6)
     assert res.in_region.tolist() == [False, False, True, False]
+    np.testing.assert_allclose(res.in_region_candidates.scores, [0.8], rtol=1e-6)
     # a candidate at exactly 0.5 is not one (> 0.5), even inside the region
     hc = _centre(parts[0]["grasp"])
     ostog2, *_ = _pipeline(database, grasps=[(*hc, 20, 8, 0.0)], scores=[0.5])
@@ -288,11 +295,24 @@ def test_no_segment_no_match_and_no_grasp_are_outcomes(database):
     res = ostog.predict(img, "hammer", "hammering")
     assert res.status == "no_grasp_in_region" and res.grasp is None and res.task_region.any()
     assert "ok" not in res.summary().split(":")[2]
+    # "NOT grasp" of an object that is all grasp: an empty region, said so
+    ostog, *_ = _pipeline(database)
+    res = ostog.predict(img, "ball", "handover")
+    assert res.status == "no_grasp_in_region" and not res.task_region.any()
+    assert "task region is empty" in res.message and not ostog.transfer.calls
+
+
+def test_non_finite_embeddings_are_an_error(database):
+    img, masks, _ = _scene()
+    bad = OSTOG(FakeSegmenter([masks[0]], [0.95]), lambda x: np.full((len(x), 4), np.nan, np.float32),
+                FakeGrasps([], []), database, transfer=GeometricTransfer())
+    with pytest.raises(FloatingPointError, match="non-finite embeddings for 1 of 1 segments"):
+        bad.predict(img, "hammer", "hammering")
 
 
 def test_bad_names_list_the_known_ones_before_any_compute(database):
     ostog, img, masks, parts, seg = _pipeline(database)
-    with pytest.raises(ValueError, match=r"unknown object 'spoon'.*known objects: hammer, cup"):
+    with pytest.raises(ValueError, match=r"unknown object 'spoon'.*known objects: hammer, cup, ball"):
         ostog.predict(img, "spoon", "hammering")
     with pytest.raises(ValueError, match=r"unknown task 'sawing'.*known tasks: transport, hammering"):
         ostog.predict(img, "hammer", "sawing")
