@@ -267,3 +267,48 @@ def test_the_loop_checks_its_settings_itself():
         loop.check_train_config({"train": {"steps": 5, "batch_size": 2, "max_train_seconds": -1}})
     with pytest.raises(loop.ConfigError, match="optim.momentum must be a number, got 'x'"):
         loop.make_optimizer({"momentum": "x"}, 10)
+
+
+def test_one_override_parser_for_dicts_and_dataclasses():
+    import dataclasses
+    from jaxtog import configs
+
+    assert configs.parse_override("a.b=1e-3") == (("a", "b"), 0.001)
+    assert configs.parse_override("a.b=(1, 2)") == (("a", "b"), (1, 2))
+    assert configs.parse_override("a.b=hello world") == (("a", "b"), "hello world")
+    cfg = {"optim": {"lr": 0.1, "steps": 3, "name": "sgd", "flag": False, "clip": None}, "model": {"k": 2}}
+    configs.apply_overrides(cfg, ["optim.lr=1", "optim.clip=5", "model.new=(1, 2)"], open_sections=("model",))
+    assert cfg["optim"]["lr"] == 1.0 and isinstance(cfg["optim"]["lr"], float) and cfg["optim"]["clip"] == 5
+    assert cfg["model"]["new"] == (1, 2)
+    for item, msg in [("optim.steps=1.5", "optim.steps must be an integer"),
+                      ("optim.flag=1", "optim.flag must be True or False"),
+                      ("optim.name=3", "optim.name must be a string"),
+                      ("optim=3", "optim must be a dict"),
+                      ("optim.lr.x=1", "'lr' is not a section of optim"),
+                      ("optim.=1", "section.key=value")]:
+        with pytest.raises(configs.ConfigError, match=msg):
+            configs.apply_override(cfg, item)
+    with pytest.raises(configs.ConfigError, match="model.k must be an integer"):
+        configs.apply_override(cfg, "model.k=x", open_sections=("model",))
+    with pytest.raises(configs.ConfigError, match="model.z must be a number"):
+        configs.apply_override(cfg, "model.z=x", open_sections=("model",), defaults={"model": {"z": 0.5}})
+
+    @dataclasses.dataclass(frozen=True)
+    class Physics:
+        iterations: int = 6
+        size: tuple = (1, 2)
+
+    @dataclasses.dataclass(frozen=True)
+    class Trial:
+        lift: float = 0.2
+        physics: Physics = Physics()
+
+    t = configs.override_dataclass(Trial(), ["lift=0.25", "physics.iterations=3", "physics.size=[3, 4]"],
+                                   sections=("physics",))
+    assert t == Trial(0.25, Physics(3, (3, 4)))
+    with pytest.raises(configs.ConfigError, match="Physics has no field 'iters'"):
+        configs.override_dataclass(Trial(), ["physics.iters=3"], sections=("physics",))
+    with pytest.raises(configs.ConfigError, match="physics.iterations must be an integer"):
+        configs.override_dataclass(Trial(), ["physics.iterations=abc"], sections=("physics",))
+    with pytest.raises(configs.ConfigError, match="use FIELD=VALUE or physics.FIELD=VALUE"):
+        configs.override_dataclass(Trial(), ["gripper.x=1"], sections=("physics",))

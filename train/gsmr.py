@@ -246,7 +246,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     m = res.last_metrics
     loss = f"loss {m['loss']:.4f}" if "loss" in m else "no loss logged"
-    print(f"finished: step {res.step} ({res.status}); {loss}; {res.images_per_s:.1f} images/s; workdir {workdir}")
+    rate = f"; {res.images_per_s:.1f} images/s" if res.images_per_s else ""
+    print(f"finished: step {res.step} ({res.status}); {loss}{rate}; workdir {workdir}")
     print(f"evaluate:  python -m eval.gsmr --workdir {workdir} --split {split}"
           + (f" --data {config['dataset']['root']}" if config['dataset'].get('root') else ""))
     if demo:
