@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# OS-TOG's two detectors on a synthetic dataset in one GPU call (< 10 min): render, train
+# the class-agnostic segmenter and the oriented grasp detector for a fixed wall-clock
+# budget each (train.max_train_seconds, compile included), evaluate both on the
+# dataset's validation split and print OS-TOG's Table III layout.
+#   bash eval/gpu/ostog_models.sh [SCENES] [MAX_SECONDS] [CONFIG] [STEPS] [EVAL_IMAGES]
+# Defaults: 1000 scenes (2000 images, 80/20 by scene), 130 s of training each, the
+# `default` configs (ResNet-50-FPN, 480x640, bf16, batch 16), a 4000-step schedule (the
+# time budget stops it first; the schedule's decay then never happens: say so when
+# reporting), 200 evaluation images. Logs and summary JSONs go to $OUT (or ./gpu_out).
+set -uo pipefail
+SCENES=${1:-1000}; MAXS=${2:-130}; CONFIG=${3:-default}; STEPS=${4:-4000}; NEVAL=${5:-200}
+OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl|DeprecationWarning|return _mask"; }
+t0=$(date +%s)
+stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
+DATA=/tmp/ostog_syn$SCENES
+nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1
+git log -1 --format='commit %h %cd' 2>/dev/null
+python -m sim.make_dataset --out "$DATA" --scenes "$SCENES" --seed 0 --workers 16 --no-progress 2>&1 | quiet | tail -2
+stamp "dataset: $SCENES scenes"
+for FAMILY in segmenter grasp_detector; do
+  WD=/tmp/runs/ostog_${FAMILY}_$CONFIG
+  python -m train.$FAMILY --config "$CONFIG" --data "$DATA" --workdir "$WD" --steps "$STEPS" \
+      --set train.max_train_seconds=$MAXS --no-progress 2>&1 | quiet | tail -4
+  cp "$WD/metrics.jsonl" "$OUT/metrics_$FAMILY.jsonl" 2>/dev/null
+  python - "$WD/metrics.jsonl" <<'EOF'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+if rows:
+    f, l = rows[0], rows[-1]
+    print(f"  trained {l['step']} steps: loss {f['loss']:.3f} (step {f['step']}) -> {l['loss']:.3f}; "
+          f"{l['images_per_s']:.0f} images/s at the end")
+EOF
+  stamp "$FAMILY trained"
+  python -m eval.$FAMILY --workdir "$WD" --max-images "$NEVAL" --out "$OUT" 2>&1 | quiet | tail -6
+  stamp "$FAMILY evaluated"
+done
+echo
+echo "OS-TOG Table III (sub-models), synthetic validation split ($NEVAL images), $CONFIG configs, ${MAXS} s of training each"
+python - "$OUT" <<'EOF'
+import json, sys
+from pathlib import Path
+out = Path(sys.argv[1])
+s = json.loads((out / "segmenter_summary.json").read_text())
+g = json.loads((out / "grasp_detector_summary.json").read_text())
+print(f"{'':28s} {'ours':>8s}   paper (OCID / Cornell)")
+print(f"{'segmentation IoU (matched)':28s} {100 * s['mask_iou']:7.1f} %   93.0 %   "
+      f"[{100 * s['recall']:.1f} % of {s['num_instances']} GT matched, {100 * s['precision']:.1f} % of detections]")
+print(f"{'segmentation mask AP':28s} {100 * s['mask_AP']:7.1f}     -        [AP50 {100 * s['mask_AP50']:.1f}]")
+print(f"{'grasp detector GA':28s} {100 * g['GA']:7.1f} %   98.1 / 96.6 %   "
+      f"[{100 * g['candidate_precision']:.1f} % of {g['num_candidates']} candidates correct]")
+EOF
+stamp done

@@ -1,0 +1,132 @@
+"""OS-TOG Table III, grasp detection: grasp accuracy (GA) with the real-rectangle check.
+
+::
+
+    python -m eval.grasp_detector --workdir runs/grasp_detector [--data DIR] [--format auto|ocid|cornell]
+        [--split NAME] [--max-images N] [--out DIR]
+
+Protocol: the validation images of the dataset the run trained on (``--data``
+overrides): an OCID-grasp layout's ``data_split`` validation file (or ``--split``), or
+Cornell's held-out fold (the run's ``dataset.folds`` / ``test_fold``). The detector
+(:class:`jaxtog.ostog_models.GraspDetectorPredictor`, grasps in the input's own pixels)
+gives its candidates, every detection with score >= 0.5 (OS-TOG's). An image counts as
+a success when its most confident candidate is a correct grasp for the image: within 30
+degrees of some ground-truth grasp of the image (any object) with rotated IoU > 0.25 on
+the real rectangles (:func:`jaxtog.metrics.grasp.grasp_success`); an image with no
+candidate is a failure. **GA** = successes / images (OS-TOG: 98.1 % OCID, 96.6 %
+Cornell; this check is stricter than the public code's, see README). Also reported: the
+share of all candidates that are correct, and the images without a candidate.
+
+A missing or broken workdir, dataset folder or split file is one line ``error: ...`` and
+exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from jaxtog import workdir as workdirs
+from jaxtog.configs import ConfigError
+from jaxtog.data.detection_batches import FORMATS
+from jaxtog.data.io import DatasetError
+from jaxtog.metrics.grasp import grasp_success
+from jaxtog.ostog_models import GraspDetectorPredictor
+
+PAPER = {"ocid": 98.1, "cornell": 96.6}          # OS-TOG Table III, GA %
+USER_ERRORS = (ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError, ValueError)
+
+
+def image_grasps(sample) -> np.ndarray:
+    """Every valid ground-truth grasp of a sample, ``[K, 5]``, whatever instance."""
+    return np.asarray(sample.grasps[sample.grasp_valid], np.float64).reshape(-1, 5)
+
+
+def evaluate(predict: Callable[[np.ndarray], dict], reader, max_images: int | None = None,
+             log_every: int = 0) -> dict[str, Any]:
+    """GA and the candidate figures (module doc) of ``predict`` (an image -> padded dict
+    of ``grasps [D, 5]``, ``scores [D]``, ``num_valid``, sorted by score) over ``reader``."""
+    n = len(reader) if max_images is None else min(len(reader), int(max_images))
+    top_ok = np.zeros(n, bool)
+    cand_ok = cand_total = no_candidate = no_gt = 0
+    t0 = time.perf_counter()
+    for i in range(n):
+        s = reader[i]
+        gt = image_grasps(s)
+        out = predict(s.image)
+        k = out["num_valid"]
+        if len(gt) == 0:
+            no_gt += 1          # still counted: a grasp is never right without ground truth
+        if k == 0:
+            no_candidate += 1
+            continue
+        ok = grasp_success(np.asarray(out["grasps"][:k], np.float64), gt) if len(gt) else np.zeros(k, bool)
+        top_ok[i] = bool(ok[0])
+        cand_ok += int(ok.sum())
+        cand_total += k
+        if log_every and (i + 1) % log_every == 0:
+            print(f"  {i + 1}/{n} images, {time.perf_counter() - t0:.0f} s", flush=True)
+    return {"num_images": n, "GA": float(top_ok.mean()) if n else 0.0, "num_success": int(top_ok.sum()),
+            "candidate_precision": cand_ok / max(cand_total, 1), "num_candidates": cand_total,
+            "images_without_candidate": no_candidate, "images_without_ground_truth": no_gt,
+            "seconds": time.perf_counter() - t0}
+
+
+def table_rows(summary: dict[str, Any], fmt: str) -> list[str]:
+    """Table III's grasp-detection rows (percent)."""
+    s = summary
+    return [f"{'grasp detection: GA (top candidate)':46s} {100 * s['GA']:6.1f} %   "
+            f"({s['num_success']} of {s['num_images']} images; paper, {fmt}: {PAPER.get(fmt, float('nan')):.1f} %)",
+            f"{'  candidates >= 0.5 that are correct':46s} {100 * s['candidate_precision']:6.1f} %   "
+            f"({s['num_candidates']} candidates; {s['images_without_candidate']} images without one)"]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.grasp_detector", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--workdir", required=True, help="a train.grasp_detector run")
+    ap.add_argument("--data", help="OCID-grasp layout or Cornell folder (default: the run's training dataset)")
+    ap.add_argument("--format", choices=FORMATS, help="dataset format (default: the run's, else auto)")
+    ap.add_argument("--split", help="OCID layout: data_split file (default: validation_0 or the only validation*.txt)")
+    ap.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
+    ap.add_argument("--max-images", type=int)
+    ap.add_argument("--out", help="folder for grasp_detector_summary.json")
+    args = ap.parse_args(argv)
+    from train import grasp_detector as tg
+    from train.detection import dataset
+    from jaxtog.data.detection_batches import detect_format
+    try:
+        config = workdirs.read_config(args.workdir)
+        ds = dict(config.get("dataset") or {})
+        root = args.data or ds.get("root")
+        if not root:
+            raise ConfigError(f"{workdirs.config_path(args.workdir)}: no dataset.root; give --data")
+        if args.data:
+            ds["format"] = "auto"
+        if args.format:
+            ds["format"] = args.format
+        fmt = ds.get("format", "auto")
+        fmt = detect_format(root) if fmt == "auto" else fmt
+        reader, desc = dataset(tg.GRASP_DETECTOR, {**ds, "format": fmt}, Path(root), "validation", args.split)
+        pred = GraspDetectorPredictor.from_workdir(args.workdir, args.step)
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"grasp detector {args.workdir} (step {pred.step}) on {desc}")
+    summary = evaluate(pred, reader, args.max_images, log_every=100)
+    summary.update(workdir=str(args.workdir), step=pred.step, data=desc, format=fmt)
+    print("OS-TOG Table III (sub-models), grasp detection")
+    print("\n".join(table_rows(summary, fmt)))
+    print(f"({summary['num_images']} images, {summary['seconds']:.0f} s)")
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "grasp_detector_summary.json").write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""train.segmenter / train.grasp_detector (through train.detection and train.loop) and
+eval.segmenter / eval.grasp_detector: configs, command-line errors, and on a drawn
+OCID-layout dataset: the segmenter's loss falls and it segments the scene it trained on;
+the grasp detector overfits one scene to grasp accuracy 1.0."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from train import detection
+from train import grasp_detector as tg
+from train import segmenter as ts
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_detection_batches import write_bar_dataset, write_cornell  # noqa: E402
+
+FAMILIES = [ts.SEGMENTER, tg.GRASP_DETECTOR]
+
+
+def rows(workdir: Path) -> list[dict]:
+    return [json.loads(l) for l in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("det", FAMILIES, ids=lambda d: d.family)
+@pytest.mark.parametrize("name", detection.CONFIG_NAMES)
+def test_every_config_builds(det, name):
+    cfg = detection.load_config(det, name)
+    mcfg = detection.model_config(det, cfg)
+    ecfg = detection.example_config(cfg, mcfg)
+    assert isinstance(mcfg, det.config_cls) and ecfg.image_size == mcfg.image_size
+    from train.loop import check_train_config, make_optimizer
+    check_train_config(cfg)
+    make_optimizer(cfg["optim"], cfg["train"]["steps"])
+    doc = (detection.CONFIG_DIR / f"{det.family}_{name}.py").read_text()
+    assert f"python -m train.{det.family} --config {name}" in doc
+    json.dumps(cfg)
+    if name == "default":
+        assert (mcfg.backbone, mcfg.image_size, mcfg.norm) == ("resnet50", (480, 640), "group")
+
+
+def test_command_line_errors(tmp_path, capsys):
+    def error(argv, main=ts.main):
+        assert main(argv + ["--workdir", str(tmp_path / "w"), "--no-progress"]) == 2
+        lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: "), lines
+        return lines[0]
+
+    assert "unknown key 'nope'" in error(["--config", "tiny", "--set", "optim.nope=1"])
+    assert "model.fc_dim must be an integer" in error(["--config", "tiny", "--set", "model.fc_dim='x'"])
+    assert "MaskRCNNConfig: backbone must be one of" in error(["--config", "tiny", "--set", "model.backbone='vgg'"])
+    assert f"--data {tmp_path / 'none'}: no such folder" in error(["--config", "tiny", "--data", str(tmp_path / "none")])
+    cornell = write_cornell(tmp_path / "cornell", 3)
+    assert "a cornell folder, but the segmenter needs ocid" in error(["--config", "tiny", "--data", str(cornell)])
+    assert "dataset.format must be one of" in error(["--config", "tiny", "--set", "dataset.format='cornell'",
+                                                     "--data", str(cornell)])
+    assert "train.steps must be an integer >= 1" in error(["--config", "tiny", "--steps", "0"], tg.main)
+    assert not (tmp_path / "w").exists()
+
+
+def _train(main, data: Path, workdir: Path, steps: int) -> None:
+    rc = main(["--config", "tiny", "--data", str(data), "--workdir", str(workdir), "--steps", str(steps),
+               "--batch-size", "1", "--no-progress", "--set", "data.augment={}", "--set", "train.log_every=20",
+               "--set", f"train.checkpoint_every={steps}"])
+    assert rc == 0
+
+
+@pytest.mark.slow
+def test_segmenter_loss_falls_and_it_segments_its_scene(tmp_path, capsys):
+    data = write_bar_dataset(tmp_path / "bars", shifts_train=(0,), shifts_val=(0,))
+    wd = tmp_path / "seg"
+    _train(ts.main, data, wd, 60)
+    r = rows(wd)
+    assert r[-1]["step"] == 60 and r[-1]["loss"] < 0.5 * r[0]["loss"], [x["loss"] for x in r]
+    for k in ("mask", "class", "rpn_class"):
+        assert r[-1][k] < r[0][k], k
+    import eval.segmenter as es
+    capsys.readouterr()
+    assert es.main(["--workdir", str(wd), "--out", str(tmp_path / "ev")]) == 0
+    printed = capsys.readouterr().out
+    assert "instance segmentation: mask IoU (matched)" in printed and "COCO mask AP" in printed
+    s = json.loads((tmp_path / "ev" / "segmenter_summary.json").read_text())
+    assert s["num_images"] == 1 and s["num_instances"] == 3
+    assert s["recall"] == 1.0 and s["mask_iou"] >= 0.7, s          # every bar found, masks close
+    assert s["mask_AP50"] >= 0.9, s
+
+
+@pytest.mark.slow
+def test_grasp_detector_overfits_one_scene_to_grasp_accuracy_one(tmp_path, capsys):
+    data = write_bar_dataset(tmp_path / "bars", shifts_train=(0,), shifts_val=(0,))
+    wd = tmp_path / "gd"
+    _train(tg.main, data, wd, 150)
+    r = rows(wd)
+    assert r[-1]["loss"] < 0.25 * r[0]["loss"], [x["loss"] for x in r]
+    import eval.grasp_detector as eg
+    capsys.readouterr()
+    assert eg.main(["--workdir", str(wd), "--out", str(tmp_path / "ev")]) == 0
+    assert "grasp detection: GA (top candidate)" in capsys.readouterr().out
+    s = json.loads((tmp_path / "ev" / "grasp_detector_summary.json").read_text())
+    assert s["num_images"] == 1 and s["GA"] == 1.0, s
+    assert s["num_candidates"] >= 5 and s["candidate_precision"] >= 0.8, s          # of 7 GT grasps

@@ -1,0 +1,41 @@
+"""OS-TOG's oriented grasp detector, the GPU default: Faster R-CNN ResNet-50 + FPN, 480 x 640,
+13 classes (invalid + 12 angle bins of 15 degrees), anchor ratios 0.25 / 0.5 / 1.
+
+    python -m train.grasp_detector --config default --workdir runs/grasp_detector          # synthetic
+    python -m train.grasp_detector --config default --data /data/OCID_grasp --workdir runs/gd_ocid
+    python -m train.grasp_detector --config default --data /data/cornell --workdir runs/gd_cornell
+
+(``python -m train.grasp_detector`` with no flags on a GPU is the first line.)
+
+The model is :class:`jaxtog.models.grasp_rcnn.GraspRCNNConfig`'s defaults (torchvision
+``fasterrcnn_resnet50_fpn`` numbers, OS-TOG's classes and anchor ratios, candidates at
+score >= 0.5) with GroupNorm (from scratch). OS-TOG trained on Cornell with 400 x 400
+crops, +-25 px shifts and flips for 5 epochs from ImageNet weights; here whole images are
+fitted to 480 x 640 with flips and colour jitter, and the optimiser is the from-scratch
+SGD recipe of GSMR-CNN's paper config. Not tuned for this model: a starting point.
+"""
+
+
+def get_config() -> dict:
+    return {
+        "model": {"backbone": "resnet50", "norm": "group", "image_size": (480, 640), "dtype": "bfloat16"},
+        "data": {                        # jaxtog.data.detection_batches.DetectionExampleConfig
+            "max_grasps": 100,
+            "augment": {"flip_lr": 0.5, "flip_ud": 0.5, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2,
+                        "hue": 0.02},
+        },
+        "dataset": {
+            "root": None,                # None: sim.default_data.default_dataset(); --data DIR
+            "train_split": None,         # OCID layout: data_split file; None: training_0 or the only training*.txt
+            "format": "auto",            # auto | ocid | cornell
+            "folds": 5, "test_fold": 0,  # Cornell: image-wise folds, the test fold held out
+        },
+        "train": {
+            "steps": 4000, "batch_size": 16, "seed": 0, "log_every": 50, "checkpoint_every": 1000,
+            "keep_checkpoints": 2, "workers": 14, "prefetch": "process", "max_train_seconds": None,
+        },
+        "optim": {
+            "name": "sgd", "lr": 0.02, "momentum": 0.9, "weight_decay": 1e-4, "clip_norm": 5.0, "warmup_steps": 500,
+            "decay_at": 0.8, "decay_factor": 0.1,
+        },
+    }

@@ -1,0 +1,253 @@
+"""What :mod:`train.segmenter` and :mod:`train.grasp_detector` share: one trainer of a
+two-stage detector (:mod:`jaxtog.models.detector`) through :func:`train.loop.train`.
+
+A :class:`Detector` names the model family (config file prefix, model and config
+classes, batch source, data format); :func:`main` is the whole command line:
+
+    python -m train.<family> [--config default|tiny|FILE.py] [--data DIR] [--workdir DIR]
+        [--steps N] [--batch-size B] [--init-from WORKDIR] [--set section.key=value ...]
+
+Config sections: ``model`` (the model config's fields), ``data``
+(:class:`jaxtog.data.detection_batches.DetectionExampleConfig`; the image size comes
+from the model), ``dataset`` (``root``: None = ``sim.default_data.default_dataset()``,
+the synthetic default, made on first use; ``train_split``: a ``data_split`` file;
+``format``: auto | ocid | cornell; ``folds`` / ``test_fold``: Cornell's image-wise
+split), ``train`` and ``optim`` (:mod:`train.loop`). Without ``--config`` a machine
+without a GPU runs the family's tiny config with its ``DEMO`` overrides.
+
+Rerunning with the same ``--workdir`` resumes; a non-finite loss stops the run (exit 1);
+a bad flag, ``--set`` item, config, dataset or workdir file is one line ``error: ...``
+and exit status 2. ``WORKDIR/config.json``'s ``model`` section is what
+:mod:`jaxtog.ostog_models` rebuilds the model from.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import importlib
+import sys
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import jax
+
+from jaxtog import configs
+from jaxtog import workdir as workdirs
+from jaxtog.data.detection_batches import DetectionExampleConfig, detect_format, model_inputs, open_dataset
+from jaxtog.data.io import DatasetError
+from jaxtog.ostog_models import config_from_section
+from train import loop
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+CONFIG_NAMES = ("default", "tiny")
+USER_ERRORS = (configs.ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError)
+
+
+@dataclasses.dataclass(frozen=True)
+class Detector:
+    """One trainable detector family.
+
+    ``family``: config prefix and command (``train/configs/<family>_<name>.py``,
+    ``python -m train.<family>``); ``config_cls`` / ``model_cls``: the model config and
+    module; ``init``: ``(config, rng) -> variables``; ``batches``: the batch source class
+    (``(reader, batch_size, DetectionExampleConfig, seed=, process_index=, process_count=)``);
+    ``keys``: the batch keys the model reads; ``formats``: dataset formats it trains on.
+    """
+
+    family: str
+    title: str
+    config_cls: type
+    model_cls: type
+    init: Callable[[Any, jax.Array], Mapping[str, Any]]
+    batches: type
+    keys: tuple[str, ...]
+    formats: tuple[str, ...] = ("ocid",)
+
+
+# ============================================================================ config
+def model_section(mcfg) -> dict[str, Any]:
+    """The fields of model config ``mcfg`` that differ from its class defaults, as a
+    config ``model`` section (so a config file can take a model from code, e.g.
+    :func:`jaxtog.models.mask_rcnn.tiny_mask_rcnn_config`, without repeating it)."""
+    base = type(mcfg)()
+    out = {}
+    for f in dataclasses.fields(mcfg):
+        v = getattr(mcfg, f.name)
+        if v != getattr(base, f.name):
+            out[f.name] = dict(v) if f.name == "loss_weights" else v
+    return out
+
+
+def load_config(det: Detector, name: str) -> dict[str, Any]:
+    """``default`` | ``tiny`` or a ``.py`` file with ``get_config()`` (:func:`jaxtog.configs.load_config_file`)."""
+    return configs.load_config_file(name, CONFIG_DIR, f"{det.family}_", CONFIG_NAMES)
+
+
+def apply_override(det: Detector, config: dict[str, Any], item: str) -> None:
+    """``section.key=value`` into ``config``; model keys not listed are checked against
+    the model config's defaults, then by the model config itself."""
+    defaults = {f.name: f.default for f in dataclasses.fields(det.config_cls) if f.default is not dataclasses.MISSING}
+    configs.apply_override(config, item, open_sections=("model",), defaults={"model": defaults})
+
+
+def model_config(det: Detector, config: Mapping[str, Any]):
+    """The model config of ``config["model"]`` (the reading the predictors use)."""
+    try:
+        return config_from_section(det.config_cls, config, "config")
+    except ValueError as e:
+        raise configs.ConfigError(str(e)) from None
+
+
+def example_config(config: Mapping[str, Any], mcfg) -> DetectionExampleConfig:
+    """The ``data`` section; the image size always comes from the model."""
+    data = dict(config.get("data", {}))
+    if "image_size" in data and tuple(data["image_size"]) != tuple(mcfg.image_size):
+        raise configs.ConfigError(f"config data.image_size={data['image_size']} disagrees with "
+                                  f"model.image_size={mcfg.image_size}; set model.image_size only")
+    data.pop("image_size", None)
+    try:
+        return DetectionExampleConfig.from_dict({**data, "image_size": mcfg.image_size})
+    except (TypeError, ValueError) as e:
+        raise configs.ConfigError(f"config data section: {e}") from None
+
+
+# ============================================================================ data + model
+def data_root(config: Mapping[str, Any]) -> Path:
+    """``dataset.root`` (``--data``) or the synthetic default (made on first use)."""
+    root = config["dataset"].get("root")
+    if root:
+        return Path(root)
+    try:
+        from sim.default_data import default_dataset
+    except ImportError as e:
+        raise DatasetError(f"no --data given and the synthetic default is unavailable ({e})") from None
+    return Path(default_dataset())
+
+
+def dataset(det: Detector, ds: Mapping[str, Any], root: Path, role: str, split_name: str | None = None):
+    """``(reader, description)`` of the ``role`` images of ``root`` under a ``dataset``
+    config section (``format``, ``folds``, ``test_fold``); a format the family cannot
+    train on is a ConfigError."""
+    fmt = ds.get("format", "auto")
+    if fmt not in ("auto",) + det.formats:
+        raise configs.ConfigError(f"dataset.format must be one of {('auto',) + det.formats} for the "
+                                  f"{det.family}, got {fmt!r}")
+    if fmt == "auto":
+        fmt = detect_format(root)
+        if fmt not in det.formats:
+            raise DatasetError(f"--data {root}: a {fmt} folder, but the {det.family} needs "
+                               f"{' or '.join(det.formats)} (instance masks)")
+    try:
+        return open_dataset(root, role, format=fmt, split_name=split_name, folds=ds.get("folds", 5),
+                            test_fold=ds.get("test_fold", 0))
+    except (DatasetError, configs.ConfigError):
+        raise
+    except ValueError as e:
+        raise configs.ConfigError(f"config dataset section: {e}") from None
+
+
+def make_model_fns(det: Detector, mcfg):
+    """``(init_fn, loss_fn)`` for :func:`train.loop.train`: the loss is ``losses["total"]``,
+    every term and the model's aux scalars are logged."""
+    model = det.model_cls(mcfg)
+
+    def init_fn(rng):
+        return det.init(mcfg, rng)
+
+    def loss_fn(params, extra, batch, rng):
+        losses, aux = model.apply({"params": params, **extra}, batch, train=True, rngs={"sample": rng})
+        return losses["total"], {**{k: v for k, v in losses.items() if k != "total"}, **aux}
+
+    return init_fn, loss_fn
+
+
+def train(det: Detector, config: Mapping[str, Any], workdir: str | Path, init_from: str | Path | None = None,
+          progress: bool = True) -> loop.TrainResult:
+    """Train (or resume) ``det`` with ``config`` in ``workdir``."""
+    config = copy.deepcopy(dict(config))
+    loop.check_train_config(config)
+    if workdirs.config_path(workdir).exists():           # a broken one fails before the data is read
+        workdirs.read_config(workdir)
+    mcfg = model_config(det, config)
+    ecfg = example_config(config, mcfg)
+    root = data_root(config)
+    reader, desc = dataset(det, config["dataset"], root, "training", config["dataset"].get("train_split"))
+    config["dataset"] = {**config["dataset"], "root": str(root), "num_images": len(reader)}
+    tc = config["train"]
+    print(f"{det.title}: {mcfg.backbone} {mcfg.image_size[0]}x{mcfg.image_size[1]} ({mcfg.dtype}); {desc}; "
+          f"batch {tc['batch_size']} over {jax.device_count()} {jax.default_backend()} device(s); "
+          f"{tc['steps']} steps; workdir {workdir}")
+    init_fn, loss_fn = make_model_fns(det, mcfg)
+    seed = int(tc.get("seed", 0))
+
+    def make_batches(pi: int, pc: int):
+        return det.batches(reader, int(tc["batch_size"]), ecfg, seed=seed, process_index=pi, process_count=pc)
+
+    return loop.train(workdir=workdir, config=config, init_fn=init_fn, loss_fn=loss_fn, make_batches=make_batches,
+                      input_fn=model_inputs(det.keys), init_from=init_from, progress=progress)
+
+
+# ============================================================================ command line
+def parse_args(det: Detector, argv: Sequence[str] | None):
+    ap = argparse.ArgumentParser(prog=f"python -m train.{det.family}", description=f"Train the {det.title}.")
+    ap.add_argument("--config", help=f"one of {CONFIG_NAMES} or a config .py file "
+                    "(default: 'default' on a GPU, a tiny demonstration on a CPU)")
+    ap.add_argument("--workdir", help=f"checkpoints + metrics (default runs/{det.family}_<config>)")
+    ap.add_argument("--steps", type=int)
+    ap.add_argument("--batch-size", type=int)
+    formats = "an OCID-grasp layout folder" + (" or a Cornell folder" if "cornell" in det.formats else "")
+    ap.add_argument("--data", help=f"{formats} (default: the synthetic default)")
+    ap.add_argument("--init-from", help="workdir whose latest params start this run (fine-tuning)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config value, e.g. --set optim.lr=0.01 (repeatable)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap.parse_args(argv)
+
+
+def build_config(det: Detector, args) -> tuple[dict[str, Any], str, bool]:
+    """The run's config from the flags: ``(config, name, is_demo)``."""
+    demo = args.config is None and jax.default_backend() == "cpu"
+    name = args.config or ("tiny" if demo else "default")
+    config = load_config(det, name)
+    if demo:
+        tiny = importlib.import_module(f"train.configs.{det.family}_tiny")
+        for k, v in tiny.DEMO.items():
+            apply_override(det, config, f"{k}={v!r}")
+    for item in args.set:
+        apply_override(det, config, item)
+    if args.steps is not None:
+        config["train"]["steps"] = args.steps
+    if args.batch_size is not None:
+        config["train"]["batch_size"] = args.batch_size
+    if args.data is not None:
+        config["dataset"]["root"] = args.data
+    return config, name, demo
+
+
+def main(det: Detector, argv: Sequence[str] | None = None) -> int:
+    args = parse_args(det, argv)
+    loop.maybe_initialize_distributed()
+    try:
+        config, name, demo = build_config(det, args)
+        loop.check_train_config(config)
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    workdir = Path(args.workdir or f"runs/{det.family}_{'demo' if demo else Path(name).stem}")
+    if demo:
+        print(f"No GPU found: running a short DEMONSTRATION (tiny {det.title}, {config['train']['steps']} "
+              f"steps). For the full configuration run on a GPU:  python -m train.{det.family} --config default")
+    try:
+        res = train(det, config, workdir, init_from=args.init_from, progress=not args.no_progress)
+    except loop.NonFiniteLoss as e:
+        print(f"\nERROR: {e}", file=sys.stderr)
+        return 1
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    m = res.last_metrics
+    loss = f"loss {m['loss']:.4f}" if "loss" in m else "no loss logged"
+    print(f"finished: step {res.step} ({res.status}); {loss}; {res.images_per_s:.1f} images/s; workdir {workdir}")
+    print(f"evaluate:  python -m eval.{det.family} --workdir {workdir}")
+    return 0
