@@ -42,6 +42,18 @@ def test_every_config_builds(det, name):
         assert (mcfg.backbone, mcfg.image_size, mcfg.norm) == ("resnet50", (480, 640), "group")
 
 
+@pytest.mark.parametrize("det", FAMILIES, ids=lambda d: d.family)
+def test_no_flags_on_a_cpu_is_the_tiny_demonstration(det):
+    import importlib
+    import jax
+    if jax.default_backend() != "cpu":
+        pytest.skip("this machine has an accelerator")
+    demo = importlib.import_module(f"train.configs.{det.family}_tiny").DEMO
+    cfg, name, is_demo = detection.build_config(det, detection.parse_args(det, []))
+    assert is_demo and name == "tiny" and cfg["train"]["steps"] == demo["train.steps"]
+    assert detection.model_config(det, cfg).backbone == "resnet_tiny"
+
+
 def test_command_line_errors(tmp_path, capsys):
     def error(argv, main=ts.main):
         assert main(argv + ["--workdir", str(tmp_path / "w"), "--no-progress"]) == 2
