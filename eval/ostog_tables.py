@@ -5,8 +5,8 @@
     python -m eval.ostog_tables --segmenter S --matcher M --grasp-detector G \\
         [--data DIR] [--split validation_0] [--images N] [--inter-refs 3] [--speed] [--out FILE]
 
-Table V. For every test image and every database object whose category is in it (one
-*presentation*), the pipeline (:class:`jaxtog.ostog.OSTOG`) segments the scene and
+Table V. For every test image and every database object whose category is in it with at
+least 100 visible pixels (one *presentation*), the pipeline (:class:`jaxtog.ostog.OSTOG`) segments the scene and
 matches the object. *Detected*: some kept segment covers an instance of that category
 (mask IoU >= 0.5); *matched*: the chosen segment does. Where it is matched, every
 affordance ``a`` of the object is transferred onto the chosen segment and scored against
@@ -49,6 +49,7 @@ from sim import trial_data as td
 
 MATCH_IOU = 0.5
 CROP_MARGIN = 8
+MIN_VISIBLE = 100      # pixels: a category whose instances show fewer is not presented
 
 
 # ============================================================================ ground truth
@@ -106,9 +107,24 @@ def crop_scores(pred: np.ndarray, gt: np.ndarray, around: np.ndarray) -> tuple[f
 
 
 # ============================================================================ Table V
-def presentations(truth: SceneTruth, db) -> list[str]:
-    """Database objects whose category is in the image (each once)."""
-    return [c for c in dict.fromkeys(truth.categories) if c in db.objects]
+def visible_categories(img: td.ImageRecord, min_pixels: int = MIN_VISIBLE) -> tuple[list[str], list[str]]:
+    """``(categories with an instance of >= min_pixels visible pixels, the others)`` of an
+    image, from its instance map and scene file only."""
+    from jaxtog.data.io import read_label_image
+    from sim.scene import load_scene
+    inst = read_label_image(img.path("seg_mask_instances_combi", "png"), "instance mask")
+    counts = np.bincount(inst.ravel())
+    best: dict[str, int] = {}
+    for o in load_scene(img.path("scene", "json")).objects:
+        px = int(counts[o.instance_id]) if o.instance_id < len(counts) else 0
+        best[o.category] = max(best.get(o.category, 0), px)
+    return [c for c, n in best.items() if n >= min_pixels], [c for c, n in best.items() if n < min_pixels]
+
+
+def presentations(truth: SceneTruth, db, min_pixels: int = MIN_VISIBLE) -> list[str]:
+    """Database objects with an instance of >= ``min_pixels`` visible pixels in the image."""
+    return [c for c in dict.fromkeys(truth.categories) if c in db.objects
+            and max(int(truth.masks[k].sum()) for k, cat in enumerate(truth.categories) if cat == c) >= min_pixels]
 
 
 def table_v(ostog, images: Sequence[td.ImageRecord], inter_refs: int = 3, seed: int = 0,

@@ -1,7 +1,7 @@
 """``python -m eval.sim_trials --grasps ostog --workdir RUN``: OS-TOG's Table VI, simulated.
 
-Every (test image, database object whose category is in the image, task that applies to
-the object) is one *presentation* (``--trials N`` samples N of them). The pipeline
+Every (test image, database object whose category is in the image with at least 100
+visible pixels, task that applies to the object) is one *presentation* (``--trials N`` samples N of them). The pipeline
 (:class:`jaxtog.ostog.OSTOG`; the networks run once per image) answers it, and:
 
 * **detected**: a kept segment covers an instance of the object's category (mask IoU >= 0.5);
@@ -83,6 +83,7 @@ class OSTOGSource:
         self.ostog = ostog
         self.args = args
         self.presentations: list[dict] = []
+        self.hidden = 0
 
     def _pipeline(self, root: Path):
         if self.ostog is None:
@@ -104,16 +105,17 @@ class OSTOGSource:
 
     def requests(self, images: Sequence[td.ImageRecord], n: int, rng: np.random.Generator
                  ) -> list[td.TrialRequest]:
-        from eval.ostog_tables import SceneTruth
+        from eval.ostog_tables import MIN_VISIBLE, SceneTruth, visible_categories
         from jaxtog.database import task_applies
-        from sim.scene import load_scene
         if not images:
             return []
         ostog = self._pipeline(images[0].seq.parent.parent)
         db = ostog.database
         todo = []
+        self.hidden = 0
         for img in images:
-            cats = {o.category for o in load_scene(img.path("scene", "json")).objects}
+            cats, hidden = visible_categories(img, MIN_VISIBLE)
+            self.hidden += sum(c in db.objects for c in hidden)
             todo += [(img, c, t) for c in db.objects if c in cats for t in db.tasks if task_applies(db, c, t)]
         if n and len(todo) > n:
             todo = [todo[i] for i in np.sort(rng.choice(len(todo), n, replace=False))]
@@ -146,6 +148,7 @@ class OSTOGSource:
         return reqs
 
     def report(self, rows: list[dict]) -> tuple[str, dict]:
+        from eval.ostog_tables import MIN_VISIBLE
         db = self.ostog.database
         by_pres = {r["info"]["presentation"]: r for r in rows if "presentation" in r.get("info", {})}
         keys = ("presentations", "detected", "matched", "with_grasp", "in_region", "trials", "success",
@@ -182,7 +185,8 @@ class OSTOGSource:
         for kind in sorted(per_kind):
             lines.append(line(f"[{kind}]", per_kind[kind]))
         lines.append(f"  matched presentations without a grasp in the region: {tot['matched'] - tot['with_grasp']}; "
-                     f"unstable worlds (counted as failures): {tot['unstable']}")
+                     f"unstable worlds (counted as failures): {tot['unstable']}; (image, object) pairs not "
+                     f"presented, under {MIN_VISIBLE} visible pixels: {self.hidden}")
         lines.append("  goals: matched >= 90 %, in region >= 95 %, success >= 90 % (paper, physical: 75.0 / 88.8 / "
                      "77.4 % intra-class)")
         return "\n".join(lines), {"per_object": per_obj, "per_constraint_kind": per_kind, "total": tot,

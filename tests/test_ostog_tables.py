@@ -140,20 +140,22 @@ def test_table_vi_source_requests_and_report(data):
     # the whole object, outside that of "NOT grasp"
     assert verdicts[("marker", "hammering")] and verdicts[("marker", "transport")]
     assert not verdicts[("marker", "handover")]
-    # a bowl has no grasp part: its grasp is at its centre, which lies in its "contain" part,
-    # so outside the region of "pouring" (NOT contain) only
-    chosen = next(p for p in pres if p["object"] == "bowl" and p["task"] == "pouring")["grasp"]
-    kb = next(k for k, c in enumerate(t.categories) if c == "bowl" and t.masks[k][int(chosen[1]), int(chosen[0])])
-    assert t.affordance(kb, "contain")[int(chosen[1]), int(chosen[0])]
-    assert all(p["in_region"] == (p["task"] != "pouring") for p in pres if p["object"] == "bowl")
-    assert len(reqs) == sum(p["trial"] for p in pres) == sum(p["matched"] for p in pres)
+    # the bowl's reference is all "contain" (seen from above): "pouring" (NOT contain) has an
+    # empty region and no grasp; its other tasks take the bowl's one grasp, in their region
+    ref = db.objects["bowl"]
+    assert not (ref.mask & ~ref.parts["contain"]).any()
+    pour = next(p for p in pres if p["object"] == "bowl" and p["task"] == "pouring")
+    assert pour["matched"] and pour["status"] == "no_grasp_in_region" and not pour["trial"]
+    assert all(p["in_region"] for p in pres if p["object"] == "bowl" and p["task"] != "pouring")
+    assert len(reqs) == sum(p["trial"] for p in pres) == sum(p["matched"] and p["has_grasp"] for p in pres)
     bowl_ids = {int(t.ids[k]) for k, c in enumerate(t.categories) if c == "bowl"}
     assert {r.target for r in reqs if r.info["task"] == "transport"} <= bowl_ids | {int(t.ids[t.categories.index("marker")])}
     rows = [{"info": r.info, "skipped": "", "success": i % 2 == 0, "unstable": False,
              "parts_grasp": [{"part": "handle", "affordances": ["grasp"]}, None]} for i, r in enumerate(reqs)]
     text, summary = src.report(rows)
     tot = summary["total"]
-    assert tot["presentations"] == want and tot["matched"] == len(reqs) and tot["trials"] == len(reqs)
+    assert tot["presentations"] == want and tot["with_grasp"] == len(reqs) == tot["trials"]
+    assert tot["matched"] == len(reqs) + 1                                  # + the bowl's pouring
     assert tot["success"] == (len(reqs) + 1) // 2
     # touched the grasp part: right for "grasp" and whole-object tasks, wrong for "NOT grasp"
     kinds = summary["per_constraint_kind"]
@@ -191,7 +193,7 @@ def test_sim_trials_runs_the_ostog_source_in_cpu_mujoco(data, tmp_path, monkeypa
     tot, pres = res["summary"]["total"], res["summary"]["presentations"]
     assert res["grasps"] == "ostog" and tot["presentations"] == 10 == len(pres)
     ran = [r for r in res["trials"] if not r["skipped"]]
-    assert tot["trials"] == len(ran) == sum(p["matched"] for p in pres) > 0
+    assert tot["trials"] == len(ran) == sum(p["matched"] and p["has_grasp"] for p in pres) > 0
     assert tot["success"] == sum(r["success"] and not r["unstable"] for r in ran)
     assert all("parts_grasp" in r for r in ran)
     assert [p["success"] for p in pres if p["trial"]] == [r["success"] and not r["unstable"] for r in ran]
