@@ -8,7 +8,6 @@ trace of every loss term over 5 SGD steps. The refactored assemblies reproduce t
 GSMR-CNN learns what it learned before.
 """
 import hashlib
-import math
 
 import jax
 import jax.numpy as jnp
