@@ -278,3 +278,84 @@ def test_resnet_freeze_at_stops_gradients():
     norm = lambda t: float(sum(np.abs(np.asarray(a)).sum() for a in jax.tree.leaves(t)))
     assert norm(g["conv1"]) == 0 and norm(g["layer1_block0"]) == 0
     assert norm(g["layer2_block0"]) > 0 and norm(g["layer4_block0"]) > 0
+
+
+# ----------------------------------------------------------------------------- fused GroupNorm
+@pytest.mark.parametrize("shape,groups", [((2, 5, 7, 32), 8), ((3, 4, 6), 2), ((2, 3, 3, 64), 32)])
+def test_fused_group_norm_equals_flax_values_and_gradients(shape, groups):
+    import flax.linen as nn
+    from jaxtog.models.norm import GroupNorm
+    rng = np.random.default_rng(shape[-1])
+    x = jnp.asarray(rng.normal(1.5, 2.0, shape), jnp.float32)       # off-centre: the mean matters
+    w = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    ref = nn.GroupNorm(num_groups=groups, epsilon=1e-5)
+    p = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape), a.dtype), ref.init(jax.random.key(0), x))
+    for relu in (False, True):
+        act = jax.nn.relu if relu else (lambda y: y)
+        f_ref = jax.jit(jax.value_and_grad(lambda p, x: jnp.sum(act(ref.apply(p, x)) * w), argnums=(0, 1)))
+        f_new = jax.jit(jax.value_and_grad(lambda p, x: jnp.sum(GroupNorm(groups, relu=relu).apply(p, x) * w),
+                                           argnums=(0, 1)))
+        (v1, g1), (v2, g2) = f_ref(p, x), f_new(p, x)
+        np.testing.assert_allclose(float(v2), float(v1), rtol=1e-4)
+        for a, b in zip(jax.tree.leaves(g2), jax.tree.leaves(g1)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def test_fused_group_norm_in_bfloat16_stays_close_to_float32():
+    from jaxtog.models.norm import group_norm
+    rng = np.random.default_rng(7)
+    x = rng.normal(3.0, 2.0, (2, 16, 16, 64)).astype(np.float32)
+    scale, bias = rng.normal(size=64).astype(np.float32), rng.normal(size=64).astype(np.float32)
+    fn = jax.jit(lambda x: group_norm(x, scale, bias, 32, 1e-5, True))
+    y16, y32 = fn(jnp.asarray(x, jnp.bfloat16)), fn(jnp.asarray(x))
+    assert y16.dtype == jnp.bfloat16 and bool(jnp.all(y16 >= 0))
+    err = np.linalg.norm(np.asarray(y16, np.float32) - np.asarray(y32)) / np.linalg.norm(np.asarray(y32))
+    assert err < 1e-2
+
+
+def test_resnet_norm_impls_share_parameters_and_function():
+    from jaxtog.models.gsmr import compile_once
+    from jaxtog.models.resnet import build_resnet
+    x = jnp.asarray(np.random.default_rng(8).normal(size=(2, 64, 64, 3)), jnp.float32)   # C5 2x2: 8 values a group
+    models = {impl: build_resnet("resnet_tiny", module_name=None, norm_impl=impl) for impl in ("flax", "fused")}
+    trees = {impl: compile_once(m.init, jax.random.key(0), x)(jax.random.key(0), x) for impl, m in models.items()}
+    assert jax.tree.structure(trees["flax"]) == jax.tree.structure(trees["fused"])
+    for a, b in zip(jax.tree.leaves(trees["flax"]), jax.tree.leaves(trees["fused"])):
+        assert a.shape == b.shape and np.array_equal(np.asarray(a), np.asarray(b))
+    rng = np.random.default_rng(9)
+    params = jax.tree.map(lambda a: jnp.asarray(a + rng.normal(0, 0.2, a.shape), a.dtype), trees["flax"])
+    out = {}
+    for impl, m in models.items():
+        f = jax.value_and_grad(lambda p: sum(jnp.sum(jnp.sin(v)) for v in m.apply(p, x).values()))
+        out[impl] = compile_once(f, params)(params)
+    np.testing.assert_allclose(float(out["fused"][0]), float(out["flax"][0]), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(out["fused"][1]), jax.tree.leaves(out["flax"][1])):
+        assert np.linalg.norm(np.asarray(a) - np.asarray(b)) <= 1e-4 * np.linalg.norm(np.asarray(b)) + 1e-6
+
+
+# ----------------------------------------------------------------------------- speed switches, whole model
+@pytest.mark.slow
+def test_speed_switches_keep_the_gsmr_losses_and_gradients():
+    # The detector core's switches (norm_impl, roi_align_impl, nms_impl, proposal_topk) on a
+    # tiny float32 GSMR-CNN: same parameter tree, same losses, same gradients to rounding.
+    from jaxtog.models.gsmr import GSMRCNN, compile_once, dummy_batch, init_variables, tiny_config
+    base = tiny_config()
+    batch = dummy_batch(base, 2, 0)
+    variables = init_variables(base, jax.random.key(0))
+
+    def run(cfg):
+        model = GSMRCNN(cfg)
+        fn = lambda v, b: jax.value_and_grad(
+            lambda p: model.apply({**v, "params": p}, b, rngs={"sample": jax.random.key(1)})[0]["total"])(v["params"])
+        return compile_once(fn, variables, batch)(variables, batch)
+
+    ref_loss, ref_grad = run(base)
+    for sw in (dict(norm_impl="fused", roi_align_impl="gather_f32", nms_impl="packed", proposal_topk="per_level"),):
+        cfg = base.replace(**sw)
+        shapes = jax.eval_shape(lambda k: init_variables(cfg, k), jax.random.key(0))
+        assert jax.tree.structure(shapes) == jax.tree.structure(variables)
+        loss, grad = run(cfg)
+        np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-4, err_msg=str(sw))
+        num = sum(float(jnp.sum((a - b) ** 2)) for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(ref_grad)))
+        den = sum(float(jnp.sum(b ** 2)) for b in jax.tree.leaves(ref_grad))
+        assert (num / den) ** 0.5 < 1e-3, (sw, (num / den) ** 0.5)

@@ -41,10 +41,10 @@ from jaxtog.models import losses as L
 from jaxtog.models.anchors import pyramid_anchors
 from jaxtog.models.fpn import FPN, LEVELS
 from jaxtog.models.heads import BoxHead, MaskHead
-from jaxtog.models.nms import batched_nms, select_detections
-from jaxtog.models.resnet import BACKBONES, build_resnet
-from jaxtog.models.roi_align import FlatPyramid, flatten_levels, pyramid_roi_align
-from jaxtog.models.rpn import RPNHead, propose, rpn_losses_and_rois
+from jaxtog.models.nms import NMS_IMPLS, batched_nms, select_detections
+from jaxtog.models.resnet import BACKBONES, NORM_IMPLS, build_resnet
+from jaxtog.models.roi_align import ROI_ALIGN_IMPLS, FlatPyramid, flatten_levels, pyramid_roi_align
+from jaxtog.models.rpn import PROPOSAL_TOPK, RPNHead, propose, rpn_losses_and_rois
 from jaxtog.models.sampling import RoiSample, box_targets, mask_targets, max_positives
 
 HEAD_LEVELS = LEVELS[:4]          # P2..P5 feed the RoI heads
@@ -98,6 +98,12 @@ class DetectorConfig:
     detection_score_threshold: float = 0.5
     loss_weights: Mapping[str, float] = dataclasses.field(default_factory=dict)
     dtype: str = "bfloat16"                # compute dtype; params are float32
+    # Speed switches (issue 14), each the same function to rounding, so the old form stays
+    # the default until measured: eval.bench_gsmr --variants.
+    norm_impl: str = "flax"                # flax | fused GroupNorm (jaxtog.models.norm)
+    roi_align_impl: str = "gather"         # gather | gather_f32 | dense (jaxtog.models.roi_align)
+    nms_impl: str = "fixed_point"          # fixed_point | packed (jaxtog.models.nms)
+    proposal_topk: str = "global"          # global | per_level (jaxtog.models.rpn)
 
     def __post_init__(self):
         name = type(self).__name__
@@ -123,6 +129,11 @@ class DetectorConfig:
             (len(self.anchor_scales) == len(LEVELS), f"anchor_scales needs one scale per level {LEVELS}, got {self.anchor_scales}"),
             (self.dtype in ("bfloat16", "float32", "float16"), f"dtype must be bfloat16|float32|float16, got {self.dtype!r}"),
             (self.num_classes >= 2, f"num_classes must be >= 2 (background + classes), got {self.num_classes}"),
+            (self.norm_impl in NORM_IMPLS, f"norm_impl must be one of {NORM_IMPLS}, got {self.norm_impl!r}"),
+            (self.roi_align_impl in ROI_ALIGN_IMPLS,
+             f"roi_align_impl must be one of {ROI_ALIGN_IMPLS}, got {self.roi_align_impl!r}"),
+            (self.nms_impl in NMS_IMPLS, f"nms_impl must be one of {NMS_IMPLS}, got {self.nms_impl!r}"),
+            (self.proposal_topk in PROPOSAL_TOPK, f"proposal_topk must be one of {PROPOSAL_TOPK}, got {self.proposal_topk!r}"),
         ]
 
     def replace(self, **kw):
@@ -195,7 +206,7 @@ def proposal_recall(proposals, pvalid, gt_boxes, gt_valid, iou: float) -> jax.Ar
 
 def multiclass_detections(cls_logits: jax.Array, box_deltas: jax.Array, rois: jax.Array, roi_valid: jax.Array,
                           image_hw: tuple[int, int], box_weights, iou_threshold: float, score_threshold: float,
-                          max_detections: int, pre_nms_topk: int):
+                          max_detections: int, pre_nms_topk: int, nms_impl: str = "fixed_point"):
     """Box-head outputs -> detections of every foreground class (torchvision's
     ``postprocess_detections``): one candidate per (RoI, class >= 1) with that class's
     softmax score and deltas, score threshold, the ``pre_nms_topk`` best, NMS within
@@ -219,7 +230,7 @@ def multiclass_detections(cls_logits: jax.Array, box_deltas: jax.Array, rois: ja
     boxes, classes, ok = take(boxes), take(classes), take(ok)
     # NMS within each class: boxes of different classes are moved apart so they never overlap.
     shifted = boxes + (classes.astype(boxes.dtype) * (max(h, w) + 1.0))[..., None]
-    keep, kvalid = batched_nms(shifted, top, iou_threshold, max_detections, ok)
+    keep, kvalid = batched_nms(shifted, top, iou_threshold, max_detections, ok, nms_impl)
     g = lambda x: jnp.take_along_axis(x, keep if x.ndim == 2 else keep[..., None], axis=1)
     v = kvalid.astype(boxes.dtype)
     return (jax.lax.stop_gradient(g(boxes) * v[..., None]), g(top) * v,
@@ -278,7 +289,8 @@ class TwoStageDetector(nn.Module):
 
     def setup(self):
         c, dt = self.config, self.config.compute_dtype
-        self.backbone = build_resnet(c.backbone, c.norm, dt, module_name=None, freeze_at=c.freeze_at)
+        self.backbone = build_resnet(c.backbone, c.norm, dt, module_name=None, freeze_at=c.freeze_at,
+                                     norm_impl=c.norm_impl)
         self.fpn = FPN(c.fpn_channels, dt)
         self.rpn_head = RPNHead(len(c.anchor_ratios), c.rpn_channels, dt)
         self.box_head = BoxHead(c.fc_dim, c.num_classes, dt)
@@ -310,7 +322,7 @@ class TwoStageDetector(nn.Module):
         """Inference proposals: ``[B, K, 4]``, scores, ``valid [B, K]``."""
         c = self.config
         return propose(logits, deltas, anchors, image_hw, c.rpn_pre_nms_topk_test, c.rpn_post_nms_topk,
-                       c.rpn_nms_iou, c.box_weights)
+                       c.rpn_nms_iou, c.box_weights, c.nms_impl, c.proposal_topk)
 
     def head_pyramid(self, feats) -> FlatPyramid:
         """P2..P5 flattened once for every RoIAlign of a step."""
@@ -318,7 +330,7 @@ class TwoStageDetector(nn.Module):
 
     def pool(self, pyr: FlatPyramid, boxes: jax.Array, size: int) -> jax.Array:
         """Multi-level RoIAlign: ``boxes [B, R, 4]`` -> ``[B, R, size, size, C]``."""
-        return pyramid_roi_align(pyr, boxes, size, self.config.sampling_ratio)
+        return pyramid_roi_align(pyr, boxes, size, self.config.sampling_ratio, impl=self.config.roi_align_impl)
 
     # ------------------------------------------------------------------ training hooks
     def ground_truth(self, batch: Mapping[str, Any]) -> tuple[jax.Array, jax.Array]:
@@ -402,7 +414,8 @@ class TwoStageDetector(nn.Module):
         class-1 (foreground) score and deltas (class-agnostic detection)."""
         c = self.config
         boxes, scores, valid = select_detections(cls_logits, box_deltas, proposals, pvalid, image_hw,
-                                                 c.box_weights, c.detection_nms_iou, threshold, c.max_detections)
+                                                 c.box_weights, c.detection_nms_iou, threshold, c.max_detections,
+                                                 nms_impl=c.nms_impl)
         return boxes, scores, valid, {}
 
     def detection_outputs(self, pyr: FlatPyramid, boxes, valid, extra) -> dict[str, jax.Array]:

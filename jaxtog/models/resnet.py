@@ -13,6 +13,11 @@ Two norms:
 * ``"frozen_bn"``: batch norm with fixed statistics and affine parameters, all four kept
   in the non-trainable ``"frozen_stats"`` collection (torchvision's FrozenBatchNorm2d,
   Matterport's ``TRAIN_BN=False``); the form imported ImageNet weights use.
+
+``norm_impl`` picks how GroupNorm is computed (same parameters, same function to
+rounding): ``"flax"`` (``flax.linen.GroupNorm``, differentiated by JAX) or ``"fused"``
+(:mod:`jaxtog.models.norm`: hand-written VJP, fewer passes over the activations, the
+ReLU that follows a norm applied inside it).
 """
 from __future__ import annotations
 
@@ -22,8 +27,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from jaxtog.models import norm as fused_norm
+
 Dtype = Any
 FROZEN_STATS = "frozen_stats"
+NORM_IMPLS = ("flax", "fused")
 
 
 def group_count(channels: int, max_groups: int = 32) -> int:
@@ -40,6 +48,7 @@ class FrozenBatchNorm(nn.Module):
 
     epsilon: float = 1e-5
     dtype: Dtype = jnp.float32
+    relu: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -48,29 +57,43 @@ class FrozenBatchNorm(nn.Module):
         scale, bias, mean, var = stat("scale", 1.0), stat("bias", 0.0), stat("mean", 0.0), stat("var", 1.0)
         mul = scale * jax.lax.rsqrt(var + self.epsilon)
         add = bias - mean * mul
-        return x * mul.astype(self.dtype) + add.astype(self.dtype)
+        y = x * mul.astype(self.dtype) + add.astype(self.dtype)
+        return nn.relu(y) if self.relu else y
 
 
-def make_norm(kind: str, dtype: Dtype, name: str, zero_init: bool = False) -> nn.Module:
-    """A norm layer of ``kind`` ("group" | "frozen_bn") named ``name``."""
+def make_norm(kind: str, dtype: Dtype, name: str, zero_init: bool = False, impl: str = "flax",
+              relu: bool = False) -> nn.Module:
+    """A norm layer of ``kind`` ("group" | "frozen_bn") named ``name``, followed by a ReLU
+    if ``relu``; ``impl`` ("flax" | "fused") computes GroupNorm (see the module docstring)."""
+    if impl not in NORM_IMPLS:
+        raise ValueError(f"norm_impl must be one of {NORM_IMPLS}, got {impl!r}")
     if kind == "group":
         scale_init = nn.initializers.zeros if zero_init else nn.initializers.ones
-        return _GroupNorm(dtype=dtype, scale_init=scale_init, name=name)
+        return _GroupNorm(dtype=dtype, scale_init=scale_init, impl=impl, relu=relu, name=name)
     if kind == "frozen_bn":
-        return FrozenBatchNorm(dtype=dtype, name=name)
+        return FrozenBatchNorm(dtype=dtype, relu=relu, name=name)
     raise ValueError(f"norm must be 'group' or 'frozen_bn', got {kind!r}")
 
 
 class _GroupNorm(nn.Module):
-    """GroupNorm whose group count adapts to the input width (see :func:`group_count`)."""
+    """GroupNorm whose group count adapts to the input width (see :func:`group_count`);
+    its parameters live in the submodule ``gn`` whichever ``impl`` computes it."""
 
     dtype: Dtype = jnp.float32
     scale_init: Any = nn.initializers.ones
+    impl: str = "flax"
+    relu: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return nn.GroupNorm(num_groups=group_count(x.shape[-1]), epsilon=1e-5, dtype=self.dtype,
-                            param_dtype=jnp.float32, scale_init=self.scale_init, name="gn")(x)
+        groups = group_count(x.shape[-1])
+        with jax.named_scope("group_norm"):      # one name in profiles (eval.profile_summary)
+            if self.impl == "fused":
+                return fused_norm.GroupNorm(groups, 1e-5, self.relu, self.dtype, jnp.float32,
+                                            self.scale_init, name="gn")(x)
+            y = nn.GroupNorm(num_groups=groups, epsilon=1e-5, dtype=self.dtype, param_dtype=jnp.float32,
+                             scale_init=self.scale_init, name="gn")(x)
+            return nn.relu(y) if self.relu else y
 
 
 def conv(features: int, kernel: int, stride: int = 1, dtype: Dtype = jnp.float32,
@@ -90,15 +113,17 @@ class BasicBlock(nn.Module):
     stride: int = 1
     norm: str = "group"
     dtype: Dtype = jnp.float32
+    norm_impl: str = "flax"
     expansion = 1
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        norm = lambda name, **kw: make_norm(self.norm, self.dtype, name, impl=self.norm_impl, **kw)
         y = conv(self.width, 3, self.stride, self.dtype, "conv1")(x)
-        y = nn.relu(make_norm(self.norm, self.dtype, "bn1")(y))
+        y = norm("bn1", relu=True)(y)
         y = conv(self.width, 3, 1, self.dtype, "conv2")(y)
-        y = make_norm(self.norm, self.dtype, "bn2", zero_init=True)(y)
-        return nn.relu(y + _shortcut(x, self.width, self.stride, self.norm, self.dtype))
+        y = norm("bn2", zero_init=True)(y)
+        return nn.relu(y + _shortcut(x, self.width, self.stride, norm, self.dtype))
 
 
 class Bottleneck(nn.Module):
@@ -108,26 +133,29 @@ class Bottleneck(nn.Module):
     stride: int = 1
     norm: str = "group"
     dtype: Dtype = jnp.float32
+    norm_impl: str = "flax"
     expansion = 4
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        norm = lambda name, **kw: make_norm(self.norm, self.dtype, name, impl=self.norm_impl, **kw)
         y = conv(self.width, 1, 1, self.dtype, "conv1")(x)
-        y = nn.relu(make_norm(self.norm, self.dtype, "bn1")(y))
+        y = norm("bn1", relu=True)(y)
         y = conv(self.width, 3, self.stride, self.dtype, "conv2")(y)
-        y = nn.relu(make_norm(self.norm, self.dtype, "bn2")(y))
+        y = norm("bn2", relu=True)(y)
         y = conv(self.width * 4, 1, 1, self.dtype, "conv3")(y)
-        y = make_norm(self.norm, self.dtype, "bn3", zero_init=True)(y)
-        return nn.relu(y + _shortcut(x, self.width * 4, self.stride, self.norm, self.dtype))
+        y = norm("bn3", zero_init=True)(y)
+        return nn.relu(y + _shortcut(x, self.width * 4, self.stride, norm, self.dtype))
 
 
-def _shortcut(x: jax.Array, out: int, stride: int, norm: str, dtype: Dtype) -> jax.Array:
+def _shortcut(x: jax.Array, out: int, stride: int, norm, dtype: Dtype) -> jax.Array:
     """Identity, or 1x1 conv + norm where the shape changes (a call inside a compact
-    parent, so the layers are that block's ``downsample_conv``/``downsample_bn``)."""
+    parent, so the layers are that block's ``downsample_conv``/``downsample_bn``);
+    ``norm(name)`` makes the block's norm layer."""
     if x.shape[-1] == out and stride == 1:
         return x
     y = conv(out, 1, stride, dtype, "downsample_conv")(x)
-    return make_norm(norm, dtype, "downsample_bn")(y)
+    return norm("downsample_bn")(y)
 
 
 class ResNet(nn.Module):
@@ -143,12 +171,13 @@ class ResNet(nn.Module):
     norm: str = "group"
     dtype: Dtype = jnp.float32
     freeze_at: int = 0    # 0: all trainable; 1: stem frozen; k: stem + layer1..layer{k-1} frozen
+    norm_impl: str = "flax"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> dict[str, jax.Array]:
         block_cls = {"bottleneck": Bottleneck, "basic": BasicBlock}[self.block]
         x = conv(self.stem_width, 7, 2, self.dtype, "conv1")(x.astype(self.dtype))
-        x = nn.relu(make_norm(self.norm, self.dtype, "bn1")(x))
+        x = make_norm(self.norm, self.dtype, "bn1", impl=self.norm_impl, relu=True)(x)
         x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
         if self.freeze_at >= 1:
             x = jax.lax.stop_gradient(x)   # no gradient -> XLA drops the frozen backward
@@ -156,7 +185,7 @@ class ResNet(nn.Module):
         for s, (n, w) in enumerate(zip(self.stage_sizes, self.widths)):
             for i in range(n):
                 stride = 2 if (s > 0 and i == 0) else 1
-                x = block_cls(w, stride, self.norm, self.dtype, name=f"layer{s + 1}_block{i}")(x)
+                x = block_cls(w, stride, self.norm, self.dtype, self.norm_impl, name=f"layer{s + 1}_block{i}")(x)
             if s + 2 <= self.freeze_at:
                 x = jax.lax.stop_gradient(x)
             feats[f"C{s + 2}"] = x
@@ -176,14 +205,18 @@ BACKBONES: dict[str, dict[str, Any]] = {
 
 
 def build_resnet(name: str, norm: str = "group", dtype: Dtype = jnp.float32,
-                 module_name: str | None = "backbone", freeze_at: int = 0) -> ResNet:
+                 module_name: str | None = "backbone", freeze_at: int = 0, norm_impl: str = "flax") -> ResNet:
     """One of :data:`BACKBONES` by ``name``. ``freeze_at`` as in :class:`ResNet`
-    (torchvision's detection default with pretrained weights is 2: stem + layer1)."""
+    (torchvision's detection default with pretrained weights is 2: stem + layer1);
+    ``norm_impl`` as in the module docstring."""
     if name not in BACKBONES:
         raise ValueError(f"backbone must be one of {sorted(BACKBONES)}, got {name!r}")
     if not 0 <= freeze_at <= 5:
         raise ValueError(f"freeze_at must be in 0..5, got {freeze_at}")
-    return ResNet(**BACKBONES[name], norm=norm, dtype=dtype, freeze_at=freeze_at, name=module_name)
+    if norm_impl not in NORM_IMPLS:
+        raise ValueError(f"norm_impl must be one of {NORM_IMPLS}, got {norm_impl!r}")
+    return ResNet(**BACKBONES[name], norm=norm, dtype=dtype, freeze_at=freeze_at, norm_impl=norm_impl,
+                  name=module_name)
 
 
 def backbone_channels(name: str) -> tuple[int, ...]:
