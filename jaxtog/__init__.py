@@ -3,7 +3,7 @@
 The model functions are importable from the top level; submodules load lazily so that
 ``import jaxtog`` stays cheap (no JAX, OpenCV or pycocotools until they are used)::
 
-    from jaxtog import GSMRCNN, GSMRConfig, GSMRPredictor, load_database
+    from jaxtog import GSMRCNN, GSMRConfig, GSMRPredictor, OSTOG, load_database
 """
 from __future__ import annotations
 
@@ -18,6 +18,12 @@ _EXPORTS = {
     "init_variables": "jaxtog.models.gsmr",
     "MaskRCNN": "jaxtog.models.mask_rcnn",
     "MaskRCNNConfig": "jaxtog.models.mask_rcnn",
+    "GraspRCNN": "jaxtog.models.grasp_rcnn",
+    "GraspRCNNConfig": "jaxtog.models.grasp_rcnn",
+    "TwoStageDetector": "jaxtog.models.detector",
+    "DetectorConfig": "jaxtog.models.detector",
+    "OSTOG": "jaxtog.ostog",
+    "OSTOGResult": "jaxtog.ostog",
     "Embedder": "jaxtog.models.embedder",
     "GSMRPredictor": "jaxtog.predict",
     "load_database": "jaxtog.database",
