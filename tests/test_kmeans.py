@@ -49,3 +49,18 @@ def test_fewer_distinct_points_than_k_marks_clusters_invalid():
     assert int(np.asarray(cvalid).sum()) == 2
     lab = np.asarray(labels)[0]
     assert len(set(lab[:5])) == 1 and len(set(lab[5:])) == 1 and lab[0] != lab[5]
+
+
+def test_tolerance_stops_at_the_same_fixed_point(toy):
+    """With tol > 0 the loop stops once centroids no longer move; on separable data that
+    is Lloyd's fixed point, the same as running every iteration."""
+    x, valid, _, _ = toy
+    key = jax.random.PRNGKey(3)
+    full = [np.asarray(a) for a in cosine_kmeans(key, x, valid, k=K, iters=300)]
+    early = [np.asarray(a) for a in cosine_kmeans(key, x, valid, k=K, iters=300, tol=1e-4)]
+    np.testing.assert_allclose(early[0], full[0], atol=1e-3)
+    np.testing.assert_array_equal(early[1], full[1])
+    # One iteration is not yet converged from k-means++ seeds: tol does not stop before it moves.
+    one = np.asarray(cosine_kmeans(key, x, valid, k=K, iters=1, tol=1e-4)[0])
+    zero = np.asarray(cosine_kmeans(key, x, valid, k=K, iters=0)[0])
+    assert np.abs(one - zero).max() > 1e-3

@@ -52,15 +52,19 @@ class CRFParams:
 
 def _conv1d(x: jnp.ndarray, weights1d: jnp.ndarray, axis: int) -> jnp.ndarray:
     """Correlate every channel of ``[B, H, W, C]`` with a centred 1-D kernel along
-    spatial ``axis`` (1 or 2), zero padding: one depthwise convolution."""
-    c = x.shape[-1]
+    spatial ``axis`` (1 or 2), zero padding. Unrolled static slices (XLA fuses them into
+    one pass; on CPU a depthwise convolution of this size is several times slower)."""
     k = weights1d.shape[0]
-    shape = (k, 1) if axis == 1 else (1, k)
-    kernel = jnp.broadcast_to(weights1d.reshape(shape + (1, 1)), shape + (1, c)).astype(x.dtype)
     r = (k - 1) // 2
-    pad = ((r, r), (0, 0)) if axis == 1 else ((0, 0), (r, r))
-    return jax.lax.conv_general_dilated(x, kernel, (1, 1), pad, dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                        feature_group_count=c, precision=jax.lax.Precision.HIGHEST)
+    pad = [(0, 0)] * 4
+    pad[axis] = (r, r)
+    xp = jnp.pad(x, pad)
+    n = x.shape[axis]
+    acc = None
+    for t in range(k):
+        term = weights1d[t] * jax.lax.slice_in_dim(xp, t, t + n, axis=axis)
+        acc = term if acc is None else acc + term
+    return acc
 
 
 def gaussian_filter(x: jnp.ndarray, sigma: float) -> jnp.ndarray:
@@ -116,19 +120,24 @@ def bilateral_filter(x: jnp.ndarray, weights: jnp.ndarray, radius: int,
     Args:
       x: ``[B, H, W, C]``.
       weights: ``[B or 1, T, H, W]`` from :func:`bilateral_weights`.
+
+    One loop step per window row, its ``2 radius + 1`` taps unrolled (static slices that
+    XLA fuses into one pass): a loop over every tap re-reads and re-writes the
+    accumulator at each, and unrolling all ``T`` taps makes compilation explode.
     """
-    _, h, w, _ = x.shape
+    b, h, w, c = x.shape
     m = radius * dilation
+    n = 2 * radius + 1
     xp = jnp.pad(x, ((0, 0), (m, m), (m, m), (0, 0)))
-    offs = jnp.asarray(_offsets(radius, dilation), jnp.int32) + m
 
-    def body(t, acc):
-        nb = jax.lax.dynamic_slice(xp, (0, offs[t, 0], offs[t, 1], 0),
-                                   (x.shape[0], h, w, x.shape[3]))
-        wt = jax.lax.dynamic_index_in_dim(weights, t, axis=1, keepdims=False)
-        return acc + wt[..., None] * nb
+    def row(i, acc):
+        rows = jax.lax.dynamic_slice_in_dim(xp, i * dilation, h, axis=1)       # [B, H, W + 2m, C]
+        wts = jax.lax.dynamic_slice_in_dim(weights, i * n, n, axis=1)          # [B or 1, n, H, W]
+        for j in range(n):
+            acc = acc + wts[:, j, :, :, None] * rows[:, :, j * dilation:j * dilation + w]
+        return acc
 
-    return jax.lax.fori_loop(0, offs.shape[0], body, jnp.zeros_like(x))
+    return jax.lax.fori_loop(0, n, row, jnp.zeros((max(b, weights.shape[0]), h, w, c), x.dtype))
 
 
 @partial(jax.jit, static_argnames=("params",))
@@ -157,15 +166,19 @@ def dense_crf(unary: jnp.ndarray, image: jnp.ndarray, params: CRFParams = CRFPar
         return params.gauss_compat * g + params.bilateral_compat * bl
 
     if unary.shape[-1] == 2:
-        # Two labels: filter q1 only; by linearity K(q0) = K(1) - K(q1).
-        m_one = message(jnp.ones_like(unary[..., :1]))
-        du = unary[..., 1:] - unary[..., :1]
+        # Two labels: filter q1 only; by linearity K(q0) = K(1) - K(q1). Many unaries on
+        # one image travel as channels ([1, H, W, B]): the filters vectorise over them.
+        du = unary[..., 1] - unary[..., 0]                               # [B, H, W]
+        shared = image.shape[0] == 1 and du.shape[0] > 1
+        du = jnp.moveaxis(du, 0, -1)[None] if shared else du[..., None]
+        m_one = message(jnp.ones_like(du[..., :1]))
 
         def step(_, q1):
             m1 = message(q1)
             return jax.nn.sigmoid(-du + 2.0 * m1 - m_one)
 
         q1 = jax.lax.fori_loop(0, params.iters, step, jax.nn.sigmoid(-du))
+        q1 = jnp.moveaxis(q1[0], -1, 0)[..., None] if shared else q1
         return jnp.concatenate([1.0 - q1, q1], axis=-1)
     q = jax.nn.softmax(-unary, axis=-1)
     q = jax.lax.fori_loop(0, params.iters,

@@ -2,8 +2,9 @@
 
 AffCorrs clusters L2-normalised descriptors (faiss / fast-pytorch-kmeans on unit
 vectors); here the same objective -- maximise the summed cosine similarity of points to
-their centroid -- runs in JAX with a fixed number of Lloyd iterations so that a batch of
-point sets of one padded size compiles once. Point sets have different sizes: ``valid``
+their centroid -- runs in JAX with at most ``iters`` Lloyd iterations (stopping early once
+the summed squared centroid shift is at most ``tol``, as fast-pytorch-kmeans, AffCorrs'
+k-means, does) so that a batch of point sets of one padded size compiles once. Point sets have different sizes: ``valid``
 marks the real points, and a cluster that ends with no member is reported invalid.
 """
 from __future__ import annotations
@@ -54,7 +55,7 @@ def _compact(x: jnp.ndarray, valid: jnp.ndarray, n: int) -> tuple[jnp.ndarray, j
 
 
 def _kmeans_one(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int, iters: int,
-                max_points: int | None):
+                max_points: int | None, tol: float):
     x = l2_normalize(x) * valid[:, None]
     full_x, full_valid = x, valid
     if max_points is not None and max_points < x.shape[0]:
@@ -65,7 +66,7 @@ def _kmeans_one(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int, iter
         sim = x @ cents.T                                  # [N, K]
         return jnp.argmax(sim, axis=1)
 
-    def step(_, cents):
+    def step(cents):
         labels = assign(cents)
         onehot = jax.nn.one_hot(labels, k, dtype=x.dtype) * valid[:, None]
         sums = onehot.T @ x                                # [K, D]
@@ -73,15 +74,29 @@ def _kmeans_one(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int, iter
         # An emptied cluster keeps its previous centroid (it may win points back).
         return jnp.where(counts[:, None] > 0, l2_normalize(sums), cents)
 
-    cents = jax.lax.fori_loop(0, iters, step, cents)
+    if tol <= 0:
+        cents = jax.lax.fori_loop(0, iters, lambda _, c: step(c), cents)
+    else:
+        # Under vmap the loop runs until every set has converged; a converged set's
+        # centroids are a fixed point of the step, so the extra steps leave them alone.
+        def cond(carry):
+            i, _, shift = carry
+            return (i < iters) & (shift > tol)
+
+        def body(carry):
+            i, c, _ = carry
+            new = step(c)
+            return i + 1, new, jnp.sum(jnp.square(new - c))
+
+        _, cents, _ = jax.lax.while_loop(cond, body, (0, cents, jnp.asarray(jnp.inf, x.dtype)))
     labels = jnp.argmax(full_x @ cents.T, axis=1)
     counts = (jax.nn.one_hot(labels, k, dtype=jnp.int32) * full_valid[:, None]).sum(0)
     return cents, jnp.where(full_valid, labels, -1), counts > 0
 
 
-@partial(jax.jit, static_argnames=("k", "iters", "max_points"))
+@partial(jax.jit, static_argnames=("k", "iters", "max_points", "tol"))
 def cosine_kmeans(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int,
-                  iters: int = 20, max_points: int | None = None
+                  iters: int = 20, max_points: int | None = None, tol: float = 0.0
                   ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Spherical k-means of a batch of padded point sets.
 
@@ -90,7 +105,9 @@ def cosine_kmeans(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int,
       x: ``[B, N, D] float32`` points (normalised here).
       valid: ``[B, N] bool`` which points are real.
       k: number of clusters (static).
-      iters: Lloyd iterations (static).
+      iters: Lloyd iterations (static); the most run when ``tol > 0``.
+      tol: stop once the summed squared shift of the centroids in one step is at most
+        ``tol`` (fast-pytorch-kmeans' rule; its default 1e-4); 0 = always ``iters`` steps.
       max_points: if set, cluster only the first ``max_points`` valid points of each set
         (all of them when no set has more): padded sets of mostly invalid points cost
         ``max_points`` instead of ``N`` per iteration. Labels still cover all points.
@@ -101,4 +118,4 @@ def cosine_kmeans(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int,
     """
     keys = jax.random.split(key, x.shape[0])
     valid = valid.astype(bool)
-    return jax.vmap(lambda kk, xx, vv: _kmeans_one(kk, xx, vv, k, iters, max_points))(keys, x, valid)
+    return jax.vmap(lambda kk, xx, vv: _kmeans_one(kk, xx, vv, k, iters, max_points, tol))(keys, x, valid)
