@@ -277,6 +277,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--baseline-set", action="append", default=[], metavar="FIELD=VALUE",
                     help="--benchmark: also run the trial configuration with these overrides on the same "
                          "trials (e.g. the settings before a change), side by side")
+    ap.add_argument("--compare", action="append", default=[], metavar="FIELD=VALUE,...",
+                    help="--benchmark: one more configuration (comma-separated overrides) on the same "
+                         "trials at the first batch size; repeat for more")
     ap.add_argument("--profile-step", action="store_true",
                     help="--benchmark: time one batched step and its MJX stages")
     ap.add_argument("--cpu-trials", type=int, default=None,
@@ -390,15 +393,20 @@ def benchmark(args: argparse.Namespace) -> dict:
     # one draw: every batch size takes the first trials of it, so a smaller batch is a subset
     order = rng.choice(len(pool), max(sizes), replace=len(pool) < max(sizes))
     configs = {"new": apply_overrides(tr.default_config(), args.set)}
+    sets = {"new": list(args.set)}
     if args.baseline_set:
         configs["baseline"] = apply_overrides(tr.default_config(), args.baseline_set)
+        sets["baseline"] = list(args.baseline_set)
+    for k, text in enumerate(args.compare, start=1):
+        sets[f"compare{k}"] = [x for x in text.split(",") if x.strip()]
+        configs[f"compare{k}"] = apply_overrides(tr.default_config(), sets[f"compare{k}"])
     on_cpu = jax.default_backend() == "cpu"
     cache_dir = tr.use_compile_cache(args.compile_cache)
     cached_before = _count_files(cache_dir)
     k_groups = 4 if args.layout_groups is None else args.layout_groups
     procs = args.cpu_procs if args.cpu_procs is not None else (os.cpu_count() or 1)
     n_cpu = args.cpu_trials or 48 * max(procs, 1)
-    runs = []
+    runs, rows = [], {}
     for cname, cfg in configs.items():
         print(f"[{cname}] {describe_trial(cfg)}", flush=True)
         builder = td.TrialBuilder(cfg)
@@ -414,40 +422,56 @@ def benchmark(args: argparse.Namespace) -> dict:
             runs.append(run)
             print(f"  MJX, batch {b:,}, {describe_groups(groups)}: {t['trials_per_s']:,.0f} trials/s "
                   f"(compile + first call {t['first_call_s']:.1f} s)", flush=True)
-    rows = {}
-    for cname, cfg in configs.items():
-        mine = [r for r in runs if r["config"] == cname]
-        best = max(mine, key=lambda r: r["trials_per_s"])
-        agree = cross_check(best["groups"], best["outs"], cfg, n_cpu, np.random.default_rng(args.seed + 1), procs)
-        outs = [o for o in best["outs"] if o is not None]
-        success = np.concatenate([o["success"][~o["unstable"]] for o in outs])
-        rows[cname] = {
-            "trial": describe_trial(cfg), "set": list(args.set if cname == "new" else args.baseline_set),
-            "mjx_trials_per_s": best["trials_per_s"], "best_batch": best["batch"], "best_layouts": best["layouts"],
-            "mjx_compile_and_first_call_s": mine[0]["first_call_s"],
-            "mjx_by_run": [{"batch": r["batch"], "layouts": r["layouts"], "trials_per_s": r["trials_per_s"],
-                            "first_call_s": r["first_call_s"], "groups": describe_groups(r["groups"])} for r in mine],
-            "cpu_trials_per_s": agree["cpu_trials_per_s"], "cpu_processes": procs, "cpu_trials": agree["trials"],
-            "ratio": best["trials_per_s"] / agree["cpu_trials_per_s"], "agreement": agree["agreement"],
-            "disagreements": agree["disagreements"][:20],
-            "success_rate_mjx": float(np.mean(success)) if len(success) else None,
-            "unstable_mjx": int(sum(o["unstable"].sum() for o in outs)), "trials_mjx": int(sum(len(o["success"]) for o in outs)),
-            "collision_pairs": tb.collision_pairs(best["groups"][0].variants[0].model)}
-    profile = None
-    if args.profile_step:
-        first = next(r for r in runs if r["config"] == "new" and r["layouts"] == 1)
-        g = next(g for g in first["groups"] if g.batch is not None)
-        profile = {"batch": len(g.batch), "ms": tb.step_profile(g, first["cfg"])}
+        rows[cname] = _benchmark_row(cname, cfg, sets[cname], [r for r in runs if r["config"] == cname],
+                                     n_cpu, np.random.default_rng(args.seed + 1), procs)
+        r = rows[cname]
+        print(f"  CPU MuJoCo, {procs} processes: {r['cpu_trials_per_s']:,.0f} trials/s on {r['cpu_trials']} of the "
+              f"same trials -> ratio {r['ratio']:.1f}x; agreement {100 * r['agreement']:.1f} %; MJX success "
+              f"{100 * (r['success_rate_mjx'] or 0):.1f} %, {r['unstable_mjx']} unstable", flush=True)
     dev = jax.local_devices()[0]
     summary = {"device": f"{len(jax.local_devices())} x {getattr(dev, 'device_kind', dev.platform)}",
                "data": str(root), "compile_cache": cache_dir, "compile_cache_files_before": cached_before,
-               "runs": rows, "step_profile_ms": profile}
-    print(benchmark_table(summary))
+               "runs": rows, "step_profile_ms": None}
+    print(benchmark_table(summary), flush=True)
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
-    (outdir / "sim_benchmark.json").write_text(json.dumps(_jsonable(summary), indent=1))
-    print(f"wrote {outdir / 'sim_benchmark.json'}")
+    path = outdir / "sim_benchmark.json"
+    path.write_text(json.dumps(_jsonable(summary), indent=1))      # again below, with the profile
+    if args.profile_step:
+        first = next(r for r in runs if r["config"] == "new" and r["layouts"] == 1)
+        g = next(g for g in first["groups"] if g.batch is not None)
+        try:
+            summary["step_profile_ms"] = {"batch": len(g.batch), "ms": tb.step_profile(g, first["cfg"])}
+            print(profile_line(summary["step_profile_ms"]))
+        except Exception as e:  # noqa: BLE001 -- the profile is a diagnostic: keep the table and JSON
+            summary["step_profile_ms"] = {"error": f"{type(e).__name__}: {e}"}
+            print(f"step profile failed: {type(e).__name__}: {e}")
+    path.write_text(json.dumps(_jsonable(summary), indent=1))
+    print(f"wrote {path}")
     return summary
+
+
+def _benchmark_row(cname: str, cfg: tr.TrialConfig, sets: list[str], mine: list[dict], n_cpu: int,
+                   rng: np.random.Generator, procs: int) -> dict:
+    """One configuration's column: its best MJX run, cross-checked in CPU MuJoCo."""
+    from sim import trial_bench as tb
+    best = max(mine, key=lambda r: r["trials_per_s"])
+    agree = cross_check(best["groups"], best["outs"], cfg, n_cpu, rng, procs)
+    outs = [o for o in best["outs"] if o is not None]
+    success = np.concatenate([o["success"][~o["unstable"]] for o in outs])
+    return {
+        "trial": describe_trial(cfg), "set": sets,
+        "mjx_trials_per_s": best["trials_per_s"], "best_batch": best["batch"], "best_layouts": best["layouts"],
+        "mjx_compile_and_first_call_s": mine[0]["first_call_s"],
+        "mjx_by_run": [{"batch": r["batch"], "layouts": r["layouts"], "trials_per_s": r["trials_per_s"],
+                        "first_call_s": r["first_call_s"], "groups": describe_groups(r["groups"])} for r in mine],
+        "cpu_trials_per_s": agree["cpu_trials_per_s"], "cpu_processes": procs, "cpu_trials": agree["trials"],
+        "ratio": best["trials_per_s"] / agree["cpu_trials_per_s"], "agreement": agree["agreement"],
+        "disagreements": agree["disagreements"][:20],
+        "success_rate_mjx": float(np.mean(success)) if len(success) else None,
+        "unstable_mjx": int(sum(o["unstable"].sum() for o in outs)),
+        "trials_mjx": int(sum(len(o["success"]) for o in outs)),
+        "collision_pairs": tb.collision_pairs(best["groups"][0].variants[0].model)}
 
 
 def benchmark_table(summary: dict) -> str:
@@ -478,12 +502,17 @@ def benchmark_table(summary: dict) -> str:
             lines.append(f"    batch {r['batch']:,}, {r['layouts']} layout(s): {r['trials_per_s']:,.0f} trials/s, "
                          f"first call {r['first_call_s']:.1f} s ({r['groups']})")
     prof = summary.get("step_profile_ms")
-    if prof:
-        ms = prof["ms"]
-        parts = [k for k in ms if k != "step"]
-        lines.append(f"one step of {prof['batch']:,} worlds: {ms['step']:.2f} ms; stages (each its own jit): "
-                     + ", ".join(f"{k} {ms[k]:.2f} ms ({100 * ms[k] / ms['step']:.0f} %)" for k in parts))
+    if prof and "ms" in prof:
+        lines.append(profile_line(prof))
     return "\n".join(lines)
+
+
+def profile_line(prof: dict) -> str:
+    """One line of :func:`sim.trial_bench.step_profile`'s stage times."""
+    ms = prof["ms"]
+    parts = [k for k in ms if k != "step"]
+    return (f"one step of {prof['batch']:,} worlds: {ms['step']:.2f} ms; stages (each its own jit): "
+            + ", ".join(f"{k} {ms[k]:.2f} ms ({100 * ms[k] / ms['step']:.0f} %)" for k in parts))
 
 
 def _count_files(path: str) -> int:

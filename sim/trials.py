@@ -5,13 +5,13 @@ mujoco_playground style: :class:`GraspTrialEnv` has ``reset(rng, trial) -> State
 :class:`TrialRunner`, which ``jit``s a whole batch of trials, sharded over all local
 devices along the batch axis.
 
-A trial (times are :class:`TrialConfig` fields; defaults: timestep 8 ms, 188 steps):
+A trial (times are :class:`TrialConfig` fields; defaults: timestep 8 ms, 162 steps):
 
     0.00-0.30 s approach: from the pre-grasp pose straight down (along the table normal)
     0.30-0.55 s close: the fingers squeeze with their force limit
     0.55-0.90 s lift by ``lift`` (0.20 m)
     0.90-1.30 s shake: one circle of ``shake_amplitude`` (1 cm) in the table plane
-    1.30-1.50 s hold
+    (``hold_s``: a still hold after the shake, 0 by default: see :class:`TrialConfig`)
 
 Success: the world stayed stable, both finger pads touch the target at the end, and the
 object's *held point* rose at least ``success_lift`` (0.15 m of the 0.20 m lift). The held
@@ -59,7 +59,11 @@ class TrialConfig:
     close_s: float = 0.25
     lift_s: float = 0.35
     shake_s: float = 0.40
-    hold_s: float = 0.20
+    # No hold after the shake (it was 0.2 s, 25 of 188 steps): the shake ends at rest, and
+    # the verdict read there equals the one after a 0.2 s hold on 4,677 of 4,679 labels of
+    # seed 3 in CPU MuJoCo (2 slow slips) and 253 of 256 of seed 11 in MJX (3 drops in the
+    # hold, 2 of which CPU MuJoCo lifts); docs/performance.md.
+    hold_s: float = 0.0
     lift: float = 0.20             # commanded lift of the gripper (m)
     success_lift: float = 0.15     # required rise of the held point (m), see module doc
     pregrasp_height: float = 0.06  # pre-grasp finger tips above the grasp point / scene top
@@ -370,7 +374,9 @@ def use_compile_cache(path: str | os.PathLike | None = None) -> str:
         jax.config.update("jax_compilation_cache_dir", target)
         # JAX decides once per process whether the cache is on, at the first compile:
         # forget a decision taken before this call (it would keep the cache off).
-        compilation_cache.reset_cache()
+        reset = getattr(compilation_cache, "reset_cache", None)
+        if reset is not None:
+            reset()
     return target
 
 

@@ -271,16 +271,18 @@ def test_benchmark_runs_both_configurations_on_the_same_trials(dataset, tmp_path
     res = st.benchmark(st.parse_args(["--benchmark", "--data", str(dataset), "--split", "all", "--batch", "6",
                                       "--batch-sweep", "4,6", "--layout-groups", "2", "--cpu-procs", "0",
                                       "--cpu-trials", "2", "--baseline-set", "hold_s=0.2", "--set", "hold_s=0.1",
+                                      "--compare", "hold_s=0.15,physics.iterations=6",
                                       "--out", str(tmp_path), "--compile-cache", str(tmp_path / "cache")]))
-    # new: batch 4 and 6 in one layout, then 6 grouped; baseline: the first size only
+    # new: batch 4 and 6 in one layout, then 6 grouped; baseline, compare1: the first size only
     # (a request whose target rests on another object is skipped: counts may fall short)
-    assert [h for h, _, _ in seen] == [0.1, 0.1, 0.1, 0.2]
-    assert seen[0][2] == seen[3][2] <= 4 < seen[1][2] == seen[2][2] <= 6
+    assert [h for h, _, _ in seen] == [0.1, 0.1, 0.1, 0.2, 0.15]
+    assert seen[0][2] == seen[3][2] == seen[4][2] <= 4 < seen[1][2] == seen[2][2] <= 6
+    assert res["runs"]["compare1"]["set"] == ["hold_s=0.15", "physics.iterations=6"]
     assert len(seen[0][1]) == 1 and len(seen[2][1]) <= 2
     new, base = res["runs"]["new"], res["runs"]["baseline"]
     assert new["cpu_trials"] == 2 and base["cpu_trials"] == 2
     assert new["ratio"] == pytest.approx(1000.0 / new["cpu_trials_per_s"])
     assert 0.0 <= new["agreement"] <= 1.0 and new["success_rate_mjx"] == 1.0
     text = capsys.readouterr().out
-    assert "| ratio MJX / CPU MuJoCo |" in text and "| new | baseline | target |" in text
+    assert "| ratio MJX / CPU MuJoCo |" in text and "| new | baseline | compare1 | target |" in text
     assert (tmp_path / "sim_benchmark.json").is_file()

@@ -8,11 +8,13 @@
 #   bash eval/gpu/sim_trials.sh bench [SCENES] [BENCH_BATCH]
 #       only the benchmark (its JSON also holds the MJX success of the ground-truth trials)
 #   bash eval/gpu/sim_trials.sh speed [SCENES] [BATCHES] [WORKERS]
-#       issue 16 in one call (< 10 min): renders the dataset (its wall time = scenes/s of
-#       make_dataset), `python -m sim.bench` (1 worker and WORKERS, default 16,24: per-scene
-#       CPU by stage), then `python -m eval.sim_trials --benchmark` at BATCHES (default
-#       8192,32768; the largest also grouped by layout) with the settings before this work
-#       (--baseline-set, batch 8192) side by side on the same trials, and a one-step profile
+#       issue 16 in one call (< 10 min with SCENES=1000): renders the dataset (its wall time
+#       = scenes/s of make_dataset), `python -m sim.bench` (1 worker and WORKERS, default
+#       16,24: per-scene CPU by stage), then `python -m eval.sim_trials --benchmark` at
+#       BATCHES (default 8192,32768, one padded layout) with the settings before this work
+#       (--baseline-set: the 0.2 s hold) and the pair culls (--compare, batch 8192) side by
+#       side on the same trials, and a one-step profile
+#       (logs also in $OUT: sim_bench.log, trial_benchmark.log, speed/sim_benchmark.json)
 # Writes JSONs, pictures and logs to $OUT (or ./gpu_out).
 set -uo pipefail
 MODE=${1:-gt}; SCENES=${2:-2000}
@@ -37,13 +39,16 @@ if [ "$MODE" = gsmr ]; then
   echo "[table III done at $(( $(date +%s) - t0 )) s]"
 elif [ "$MODE" = speed ]; then
   BATCHES=${3:-8192,32768}; WORKERS=${4:-16,24}
-  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null; nproc
-  python -m sim.bench --scenes 200 --workers "$WORKERS" 2>&1 | quiet | tail -20
+  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null; echo "$(nproc) CPUs"
+  python -m sim.bench --scenes 160 --workers "$WORKERS" 2>&1 | quiet | tee "$OUT/sim_bench.log" | tail -20
   echo "[sim.bench done at $(( $(date +%s) - t0 )) s]"
-  # before = the trial settings of the H100 run of 2026-12-13 (4,533 trials/s at 8192)
-  python -m eval.sim_trials --benchmark --data "$DATA" --batch 8192 --batch-sweep "$BATCHES" \
-      --baseline-set physics.max_geom_pairs=-1 --baseline-set hold_s=0.2 --profile-step \
-      --cpu-procs 16 --out "$OUT/speed" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -40
+  # baseline = the trial settings of the H100 run of 2026-12-13 (4,533 trials/s at 8192: a 0.2 s
+  # hold); compare1/2 = MJX's pair cull to the 12 / 8 nearest pairs per collision function
+  python -m eval.sim_trials --benchmark --data "$DATA" --batch 8192 --batch-sweep "$BATCHES" --layout-groups 1 \
+      --baseline-set hold_s=0.2 --compare physics.max_geom_pairs=12 --compare physics.max_geom_pairs=8 \
+      --profile-step \
+      --cpu-procs 16 --out "$OUT/speed" --compile-cache /tmp/jax_cache 2>&1 | quiet \
+      | tee "$OUT/trial_benchmark.log" | tail -60
   echo "[trial benchmark done at $(( $(date +%s) - t0 )) s]"
 elif [ "$MODE" = bench ]; then
   python -m eval.sim_trials --benchmark --data "$DATA" --batch "${3:-8192}" --cpu-procs 16 --out "$OUT/bench" \
