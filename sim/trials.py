@@ -61,8 +61,10 @@ class TrialConfig:
     shake_s: float = 0.40
     # No hold after the shake (it was 0.2 s, 25 of 188 steps): the shake ends at rest, and
     # the verdict read there equals the one after a 0.2 s hold on 4,677 of 4,679 labels of
-    # seed 3 in CPU MuJoCo (2 slow slips) and 253 of 256 of seed 11 in MJX (3 drops in the
-    # hold, 2 of which CPU MuJoCo lifts); docs/performance.md.
+    # seed 3 and 256 of 256 of seed 11 in CPU MuJoCo (2 slow slips). In MJX (JAX CPU, 256
+    # of seed 11, run together with a 12-pair cull) 4 verdicts changed: 3 drops in the
+    # hold now lift (CPU MuJoCo lifts 2), 1 lift fails, the cull's (it fails with the cull
+    # alone); docs/performance.md.
     hold_s: float = 0.0
     lift: float = 0.20             # commanded lift of the gripper (m)
     success_lift: float = 0.15     # required rise of the held point (m), see module doc
