@@ -86,7 +86,7 @@ def target_table(results: list[dict]) -> str:
     cpu = one["stage_cpu_ms"]
     return "\n".join([
         "| | measured | target |", "|---|---|---|",
-        f"| labelled scenes/s, `python -m sim.bench` ({best['workers']} workers) | {best['scenes_per_s']:.1f} | >= 150 |",
+        f"| labelled scenes/s, `python -m sim.bench` ({best['workers']} worker(s)) | {best['scenes_per_s']:.1f} | >= 150 |",
         f"| images/s | {best['images_per_s']:.1f} | |",
         f"| per-scene CPU, one process | {sum(cpu.values()):.0f} ms (" + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
         + ") | < ~100 ms |"])

@@ -7,7 +7,8 @@
 * :func:`sim.trial_bench.collision_pairs` counts what MJX checks per step, by hand;
 * :func:`sim.trials.use_compile_cache`: ``$JAXTOG_CACHE/jax_cache`` unless the user chose
   a folder, also after an earlier compile in the same process;
-* importing the trials prints none of mujoco-mjx's Warp notices.
+* importing the trials prints none of mujoco-mjx's Warp notices;
+* sim.bench's target rows (scenes/s at the most workers, one process's CPU by stage).
 """
 from __future__ import annotations
 
@@ -139,3 +140,13 @@ def test_benchmark_table_prints_the_issue_rows():
     assert "| ratio MJX / CPU MuJoCo | 15.4x | 5.9x | >= 10x |" in text
     assert "95.5 % (3 of 32,768 unstable)" in text and "96.0 %" in text and "3.5 s" in text
     assert "collision 1.00 ms (50 %)" in text
+
+
+def test_sim_bench_target_rows_sum_the_single_process_stages():
+    from sim.bench import target_table
+    results = [{"workers": 1, "scenes_per_s": 5.0, "images_per_s": 10.0,
+                "stage_cpu_ms": {"settle": 20.0, "render": 30.0, "labels": 60.0, "encode": 36.0}},
+               {"workers": 16, "scenes_per_s": 80.0, "images_per_s": 160.0, "stage_cpu_ms": {"settle": 40.0}}]
+    text = target_table(results)
+    assert "(16 worker(s)) | 80.0 | >= 150 |" in text and "| images/s | 160.0 |" in text
+    assert "| 146 ms (settle 20, render 30, labels 60, encode 36) | < ~100 ms |" in text
