@@ -1,4 +1,5 @@
 """AffCorrs in JAX: cycle scores, the classical extractor's frame and a whole transfer."""
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -93,8 +94,7 @@ def _tool(size, angle, length, head, centre=(32, 32)):
 @pytest.fixture(scope="module")
 def model():
     ext = make_extractor("classical", size=64, stride=4)
-    cfg = ac.AffCorrsConfig(k_target=24, contrast=True, unary_bg=0.0)
-    return ac.AffCorrs(ext, cfg)
+    return ac.AffCorrs(ext, ac.AffCorrsConfig(k_target=24))
 
 
 def test_object_frame_points_along_the_handle():
@@ -116,15 +116,40 @@ def test_object_frame_points_along_the_handle():
 def test_transfers_a_part_across_pose_and_size(model):
     ref_img, ref_obj, ref_head = _tool(64, 20, 46, 8)
     tgt_img, tgt_obj, tgt_head = _tool(64, 115, 38, 7, centre=(30, 33))
+    handle, tgt_h = ref_obj & ~ref_head, tgt_obj & ~tgt_head
+    iou = lambda a, b: (a & b).sum() / (a | b).sum()
+    # AffCorrs' protocol: the given mask seeds the fg/bg split and the prediction is not
+    # clipped; clip=True only ANDs the same prediction with the mask.
     pred = model.transfer(ref_img, ref_obj, ref_head, tgt_img, tgt_obj)
-    iou = (pred & tgt_head).sum() / (pred | tgt_head).sum()
-    assert pred.shape == tgt_obj.shape and not (pred & ~tgt_obj).any()
-    assert iou > 0.7, iou
-    # The other part (the handle) goes to the handle.
-    handle = ref_obj & ~ref_head
-    pred_h = model.transfer(ref_img, ref_obj, handle, tgt_img, tgt_obj)
-    tgt_h = tgt_obj & ~tgt_head
-    assert (pred_h & tgt_h).sum() / (pred_h | tgt_h).sum() > 0.7
+    clipped = model.transfer(ref_img, ref_obj, ref_head, tgt_img, tgt_obj, clip=True)
+    assert pred.shape == tgt_obj.shape and np.array_equal(clipped, pred & tgt_obj)
+    assert iou(clipped, tgt_head) > 0.7
+    assert iou(model.transfer(ref_img, ref_obj, handle, tgt_img, tgt_obj, clip=True), tgt_h) > 0.7
+    # The strict split (the mask decides every cell) keeps the part on the object.
+    strict = ac.AffCorrs(model.extractor, dataclasses.replace(model.config, strict_mask=True))
+    assert iou(strict.transfer(ref_img, ref_obj, ref_head, tgt_img, tgt_obj), tgt_head) > 0.7
+    # Without the strict split, background cells beside the object can take object
+    # clusters: the classical descriptors' object-frame position code is what they share.
+    assert (pred & ~tgt_obj).sum() > 0.5 * tgt_head.sum()
+    no_pos = ac.AffCorrs(make_extractor("classical", size=64, stride=4, coord_weight=0.0), model.config)
+    assert iou(no_pos.transfer(ref_img, ref_obj, ref_head, tgt_img, tgt_obj), tgt_head) > 0.7
+    # No mask at all: the border-contrast saliency finds the tool on the plain table.
+    assert iou(no_pos.transfer(ref_img, ref_obj, ref_head, tgt_img, None), tgt_head) > 0.6
+
+
+def test_saliency_foreground_finds_the_object_without_its_mask():
+    img, obj, _ = _tool(64, 30, 44, 8)
+    ext = make_extractor("classical", size=64, stride=4)
+    sal = ext.saliency(img[None])
+    assert sal.shape == (1, 64, 64) and sal.min() == 0.0 and sal.max() == 1.0
+    fg = ac.saliency_foreground(ext, img[None], threshold=None)[0]
+    assert (fg & obj).sum() / (fg | obj).sum() > 0.8
+    # A fixed cut: everything above it; min_component drops a far, small blob.
+    img2 = img.copy()
+    img2[2:5, 58:61] = (250, 250, 40)
+    fg_all = ac.saliency_foreground(ext, img2[None], threshold=None)[0]
+    fg_big = ac.saliency_foreground(ext, img2[None], threshold=None, min_component=0.3)[0]
+    assert fg_all[3, 59] and not fg_big[3, 59] and (fg_big & obj).sum() == (fg_all & obj).sum()
 
 
 def test_pose_search_order_and_selection():
@@ -145,7 +170,7 @@ def test_rotate_keeps_masks_aligned():
 
 @pytest.mark.skipif(not (UMD_I / "dataset").is_dir(), reason="../shared/datasets/UMD_i not present")
 def test_floor_on_three_umd_objects_equals_hand_computation():
-    from eval.umd_i import benchmark_pairs, floor_scores, summarise
+    from eval.affordance_transfer import benchmark_pairs, floor_scores, summarise
     from jaxtog.data.umd_i import load_umd_i_object
     from jaxtog.metrics.affordance import mask_iou
 
@@ -155,7 +180,7 @@ def test_floor_on_three_umd_objects_equals_hand_computation():
     pairs = benchmark_pairs(cats, {"grasp": ("hammer", "mallet"), "pound": ("hammer", "mallet")})
     assert pairs["intra"]["grasp"] == [(0, 1), (1, 0)]
     assert sorted(pairs["inter"]["pound"]) == [(0, 2), (1, 2), (2, 0), (2, 1)]
-    res = summarise(floor_scores(samples, pairs), pairs)
+    res = summarise(floor_scores(samples, pairs, [s.masks[0] for s in samples]), pairs)
     iou = lambda j, k: mask_iou(samples[j].masks[0], samples[j].affordance_masks[k])
     grasp, pound = 0, 4
     assert res["intra"]["per_affordance"]["grasp"]["iou"] == pytest.approx((iou(1, grasp) + iou(0, grasp)) / 2)

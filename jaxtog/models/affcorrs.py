@@ -2,8 +2,10 @@
 
 Hadjivelichkov et al., "One-Shot Transfer of Affordance Regions? AffCorrs!" (CoRL 2022);
 reference code ``RPL-CS-UCL/UCL-AffCorrs`` (``models/aff_corrs.py``). Given a reference
-crop with an object mask and a part mask, and a target crop (with its object mask, or a
-saliency map), predict the part's region on the target:
+crop with an object mask and a part mask, and a target crop with a foreground mask (a
+given object mask, which as in AffCorrs only seeds the foreground/background split and
+does not clip the prediction, or the extractor's thresholded saliency), predict the
+part's region on the target:
 
 1. dense descriptors of both crops from a pluggable extractor
    (:mod:`jaxtog.models.extractors`), both resized to one fixed side ``S`` so that every
@@ -47,11 +49,21 @@ ANGLES: tuple[int, ...] = (0, 45, 90, 135, 180, 225, 270, 315)
 
 @dataclasses.dataclass(frozen=True)
 class AffCorrsConfig:
-    """AffCorrs settings (defaults: the paper's, with the CRF scaled to ``S = 128``).
+    """AffCorrs settings; the defaults are the paper's code (``UCL-AffCorrs``), with its
+    CRF kernels (given in pixels of a 256 crop) scaled to the ``S = 128`` working side.
 
     ``unary_bg`` is the constant "not part" energy (AffCorrs: 0.5 k_part / k_target =
     0.0625). With ``contrast`` the rest of the reference object is scored like the part
-    and its score, plus ``unary_bg``, is the not-part energy instead.
+    and its score, plus ``unary_bg``, is the not-part energy instead (not in AffCorrs).
+    ``strict_mask``: foreground cells take only foreground clusters and background cells
+    are background (not in AffCorrs, where every cell takes the argmax over [foreground
+    similarities, best background similarity]). ``saliency_threshold``: foreground =
+    saliency map > threshold when no target mask is given (AffCorrs: 0.065 on DINO's CLS
+    attention); None = Otsu's threshold per image (for maps not calibrated like DINO's).
+    ``saliency_min_component``: then drop foreground components smaller than this
+    fraction of the largest (0 = keep all, as AffCorrs does).
+    ``upsample``: cell scores -> pixels before the CRF (AffCorrs: ``torch.nn.Upsample``,
+    nearest).
     """
 
     k_part: int = 10
@@ -62,11 +74,19 @@ class AffCorrsConfig:
     temp_qt: float = 0.2
     unary_bg: float = 0.0625
     contrast: bool = False
-    kmeans_iters: int = 20
+    kmeans_iters: int = 300           # AffCorrs: fast-pytorch-kmeans, max_iter 300, tol 1e-4
+    kmeans_tol: float = 1e-4
     log_bin: bool = False             # AffCorrs' log-binned descriptors (applied to cached raw grids)
-    strict_mask: bool = True          # a given target mask decides fg/bg cells outright
+    strict_mask: bool = False
+    saliency_threshold: float | None = 0.065
+    saliency_min_component: float = 0.0
+    upsample: str = "nearest"
     crf: CRFParams | None = CRFParams(gauss_sxy=1.5, bilateral_sxy=2.5)
     angles: tuple[int, ...] = ANGLES
+
+    def __post_init__(self):
+        if self.upsample not in ("nearest", "bilinear"):
+            raise ValueError(f"upsample must be 'nearest' or 'bilinear', got {self.upsample!r}")
 
 
 # ----------------------------------------------------------------------------- steps
@@ -104,35 +124,38 @@ def point_budget(valid) -> int:
 
 
 def part_clusters(key: jax.Array, desc: jnp.ndarray, part: jnp.ndarray, k: int,
-                  iters: int = 20) -> tuple[jnp.ndarray, jnp.ndarray]:
+                  iters: int = 20, tol: float = 0.0) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Cosine k-means of the part's cells: ``desc [B, P, D]``, ``part [B, P] bool`` ->
     centroids ``[B, k, D]``, cluster validity ``[B, k]`` (host-side: picks the budget)."""
-    cents, _, valid = cosine_kmeans(key, desc, part, k=k, iters=iters, max_points=point_budget(part))
+    cents, _, valid = cosine_kmeans(key, desc, part, k=k, iters=iters, max_points=point_budget(part), tol=tol)
     return cents, valid
 
 
 def target_clusters(key: jax.Array, desc: jnp.ndarray, fg: jnp.ndarray, k_fg: int,
-                    k_bg: int, iters: int = 20, strict: bool = True):
+                    k_bg: int, iters: int = 20, strict: bool = False, tol: float = 0.0):
     """Foreground/background clusters of target crops.
 
     Args:
       desc: ``[B, P, D]`` target descriptors; fg: ``[B, P] bool`` foreground cells.
-      strict: fg cells take their nearest foreground cluster and bg cells are background
-        (a given object mask); otherwise every cell takes the argmax over [foreground
-        similarities, best background similarity], as AffCorrs does with saliency.
+      strict: fg cells take their nearest foreground cluster and bg cells are background;
+        otherwise (AffCorrs, with a given mask or with saliency alike) every cell takes
+        the argmax over [foreground similarities, best background similarity].
+      iters, tol: k-means iterations (the most, with ``tol > 0``) and stopping tolerance.
 
     Returns:
       centroids ``[B, k_fg, D]``, cluster validity ``[B, k_fg]``, labels ``[B, P] int32``
       in ``0..k_fg`` (``k_fg`` = background).
     """
     kf, kb = jax.random.split(key)
-    cents, labels_fg, valid = cosine_kmeans(kf, desc, fg, k=k_fg, iters=iters, max_points=point_budget(fg))
+    cents, labels_fg, valid = cosine_kmeans(kf, desc, fg, k=k_fg, iters=iters, max_points=point_budget(fg),
+                                            tol=tol)
     if strict:
         labels = jnp.where(fg, labels_fg, k_fg)
         return cents, valid, labels
     # AffCorrs fits the background on every 8th background descriptor.
     sub = (~fg) & (jnp.arange(fg.shape[1]) % 8 == 0)
-    bg_cents, _, bg_valid = cosine_kmeans(kb, desc, sub, k=k_bg, iters=iters, max_points=point_budget(sub))
+    bg_cents, _, bg_valid = cosine_kmeans(kb, desc, sub, k=k_bg, iters=iters, max_points=point_budget(sub),
+                                          tol=tol)
     sim_fg = jnp.where(valid[:, None, :], jnp.einsum("bpd,bkd->bpk", desc, cents), -jnp.inf)
     sim_bg = jnp.where(bg_valid[:, None, :], jnp.einsum("bpd,bkd->bpk", desc, bg_cents), -jnp.inf)
     both = jnp.concatenate([sim_fg, jnp.max(sim_bg, -1, keepdims=True)], -1)
@@ -180,9 +203,10 @@ def paint(scores: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
     return jnp.take_along_axis(padded, labels, axis=1)
 
 
-def upsample(cells: jnp.ndarray, size: int) -> jnp.ndarray:
-    """``[R, g, g] -> [R, S, S]`` bilinear (cell values sit at cell centres)."""
-    return jax.image.resize(cells, (cells.shape[0], size, size), "bilinear")
+def upsample(cells: jnp.ndarray, size: int, method: str = "bilinear") -> jnp.ndarray:
+    """``[R, g, g] -> [R, S, S]``, ``"bilinear"`` (cell values sit at cell centres) or
+    ``"nearest"`` (AffCorrs' ``torch.nn.Upsample`` default)."""
+    return jax.image.resize(cells, (cells.shape[0], size, size), method)
 
 
 def refine(part_energy: jnp.ndarray, rest_energy: jnp.ndarray, image: jnp.ndarray,
@@ -206,10 +230,11 @@ def transfer_onto_target(ref: dict, tgt: dict, config: AffCorrsConfig) -> jnp.nd
         ``part_cents [R, Kq, D]``, ``part_cvalid [R, Kq]``; with ``config.contrast`` also
         ``rest [R, P]``, ``rest_cents``, ``rest_cvalid``.
       tgt: ``cents [Kt, D]``, ``cvalid [Kt]``, ``labels [P]`` (Kt = background),
-        ``image [S, S, 3]``, ``mask [S, S] bool`` (predictions are clipped to it) .
+        ``image [S, S, 3]`` (other keys are ignored).
 
     Returns:
-      ``[R, S, S] float32`` P(part) at the working size.
+      ``[R, S, S] float32`` P(part) at the working size, not clipped to any mask
+      (AffCorrs does not clip; a caller that wants it multiplies by its mask).
     """
     r = ref["desc"].shape[0]
     g = int(round(ref["desc"].shape[1] ** 0.5))
@@ -218,15 +243,15 @@ def transfer_onto_target(ref: dict, tgt: dict, config: AffCorrsConfig) -> jnp.nd
     cents, cvalid = tgt["cents"][None], tgt["cvalid"][None]
     s_part = cycle_scores(desc, ref["valid"], ref["part"], ref["part_cents"],
                           ref["part_cvalid"], cents, cvalid, config.temp_ts, config.temp_qt)
-    part_map = upsample(paint(s_part, tgt["labels"][None]).reshape(r, g, g), size)
+    part_map = upsample(paint(s_part, tgt["labels"][None]).reshape(r, g, g), size, config.upsample)
     if config.contrast:
         s_rest = cycle_scores(desc, ref["valid"], ref["rest"], ref["rest_cents"],
                               ref["rest_cvalid"], cents, cvalid, config.temp_ts, config.temp_qt)
-        rest_map = upsample(paint(s_rest, tgt["labels"][None]).reshape(r, g, g), size) + config.unary_bg
+        rest_map = upsample(paint(s_rest, tgt["labels"][None]).reshape(r, g, g), size, config.upsample) \
+            + config.unary_bg
     else:
         rest_map = jnp.full_like(part_map, config.unary_bg)
-    prob = refine(part_map, rest_map, tgt["image"][None], config.crf)
-    return prob * tgt["mask"][None]
+    return refine(part_map, rest_map, tgt["image"][None], config.crf)
 
 
 # ----------------------------------------------------------------------------- rotation search
@@ -301,11 +326,19 @@ def paste_back(prob: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return big[py:py + h, px:px + w]
 
 
+def part_mask(prob: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Working-size P(part) ``[S, S]`` -> ``[H, W] bool`` part mask at the crop's size:
+    ``P > 0.5``. A tie is "not part", as AffCorrs' ``argmax`` over [not part, part] picks
+    the first label (e.g. a background cell whose part and not-part energies are equal)."""
+    return paste_back(prob, shape) > 0.5
+
+
 class AffCorrs:
     """Single-pair convenience wrapper around the batched steps.
 
     ``AffCorrs(make_extractor("classical")).transfer(ref_img, ref_obj, ref_part, tgt_img,
-    tgt_obj)`` -> ``[H_t, W_t] bool``.
+    tgt_obj)`` -> ``[H_t, W_t] bool``. ``tgt_obj`` (optional) seeds the target's
+    foreground/background split as in AffCorrs; without it the extractor's saliency does.
     """
 
     def __init__(self, extractor, config: AffCorrsConfig = AffCorrsConfig(), seed: int = 0):
@@ -325,23 +358,72 @@ class AffCorrs:
         return jax.tree.map(lambda *x: jnp.concatenate(x), *encs)
 
     def encode_target(self, image: np.ndarray, obj: np.ndarray | None) -> dict:
+        """Target crop (+ optional object mask) -> batched target dict of one target."""
         s = self.extractor.size
-        masks = np.ones((1,) + image.shape[:2], bool) if obj is None else obj[None].astype(bool)
-        img, ms = resize_crop(image, masks, s)
-        return encode_targets(self.extractor, img[None], ms, self.config, self.key,
-                              have_mask=obj is not None)
+        if obj is None:
+            img, _ = resize_crop(image, np.zeros((0,) + image.shape[:2], bool), s)
+            fg = saliency_foreground(self.extractor, img[None], self.config.saliency_threshold,
+                                     self.config.saliency_min_component)
+        else:
+            img, fg = resize_crop(image, obj[None].astype(bool), s)
+        return encode_targets(self.extractor, img[None], fg, self.config, self.key)
 
     def transfer(self, ref_image, ref_obj, ref_part, tgt_image, tgt_obj=None,
-                 rotation_search: bool = False, flip_search: bool = False) -> np.ndarray:
-        """One reference part onto one target: ``[H_t, W_t] bool``."""
+                 rotation_search: bool = False, flip_search: bool = False,
+                 clip: bool = False) -> np.ndarray:
+        """One reference part onto one target: ``[H_t, W_t] bool`` (``clip``: and'ed with
+        ``tgt_obj``, which AffCorrs does not do)."""
         poses = pose_hypotheses(rotation_search, flip_search, self.config.angles)
         ref = self.encode_reference(ref_image, ref_obj, ref_part, poses)
         tgt = self.encode_target(tgt_image, tgt_obj)
         a = int(select_pose(ref["embed"], tgt["embed"][0]))
         one = {k: v[a:a + 1] for k, v in ref.items() if k != "embed"}
         prob = transfer_onto_target(one, target_slice(tgt, 0), self.config)
-        out = paste_back(np.asarray(prob[0]), tgt_image.shape[:2]) >= 0.5
-        return out if tgt_obj is None else out & tgt_obj.astype(bool)
+        out = part_mask(np.asarray(prob[0]), tgt_image.shape[:2])
+        return out & tgt_obj.astype(bool) if clip and tgt_obj is not None else out
+
+
+def otsu_threshold(values: np.ndarray) -> float:
+    """Otsu's threshold of values in [0, 1] (256 levels): the cut that maximises the
+    between-class variance. ``[...] -> float``."""
+    q = np.clip(np.round(np.asarray(values, np.float64).ravel() * 255), 0, 255).astype(np.uint8)
+    t, _ = cv2.threshold(q[None], 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    return float(t) / 255.0
+
+
+def drop_small_components(mask: np.ndarray, min_fraction: float) -> np.ndarray:
+    """``[H, W] bool`` without the 8-connected components smaller than ``min_fraction``
+    of the largest one (0: unchanged)."""
+    if min_fraction <= 0 or not mask.any():
+        return mask
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    area = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.concatenate([[False], area >= min_fraction * area.max()])
+    return keep[lab]
+
+
+def saliency_foreground(extractor, images: np.ndarray, threshold: float | None,
+                        min_component: float = 0.0) -> np.ndarray:
+    """Foreground from the extractor's saliency alone (no mask): ``[B, S, S, 3]`` ->
+    ``[B, S, S] bool``.
+
+    The map (any square grid: DINO's patch cells, the classical extractor's pixels) is
+    resized nearest to ``S`` (AffCorrs resizes nearest to its patch grid) and thresholded:
+    ``map > threshold``, or ``> `` Otsu's threshold of each map when ``threshold`` is None;
+    then components under ``min_component`` x the largest are dropped
+    (:func:`drop_small_components`). An extractor with no saliency map gives every pixel.
+    """
+    images = np.asarray(images)
+    s = images.shape[1]
+    sal = extractor.saliency(images)
+    if sal is None:
+        return np.ones(images.shape[:3], bool)
+    out = []
+    for m in np.asarray(sal, np.float32):
+        m = cv2.resize(m, (s, s), interpolation=cv2.INTER_NEAREST)
+        fg = m > (otsu_threshold(m) if threshold is None else threshold)
+        out.append(drop_small_components(fg, min_component))
+    return np.stack(out)
 
 
 def encode_references(extractor, images: np.ndarray, objs: np.ndarray, parts: np.ndarray,
@@ -356,39 +438,42 @@ def encode_references(extractor, images: np.ndarray, objs: np.ndarray, parts: np
     partc = cell_masks(parts, g).reshape(b, -1) & objc
     flat = prepare(desc, config)
     kp, kr = jax.random.split(key)
-    pc, pv = part_clusters(kp, flat, partc, config.k_part, config.kmeans_iters)
+    pc, pv = part_clusters(kp, flat, partc, config.k_part, config.kmeans_iters, config.kmeans_tol)
     out = {"desc": desc.reshape(b, g * g, d), "valid": jnp.ones((b, g * g), bool), "part": partc,
            "part_cents": pc, "part_cvalid": pv, "embed": embed}
     if config.contrast:
         rest = objc & ~partc
-        rc, rv = part_clusters(kr, flat, rest, config.k_rest, config.kmeans_iters)
+        rc, rv = part_clusters(kr, flat, rest, config.k_rest, config.kmeans_iters, config.kmeans_tol)
         out.update(rest=rest, rest_cents=rc, rest_cvalid=rv)
     return out
 
 
-def encode_targets(extractor, images: np.ndarray, objs: np.ndarray, config: AffCorrsConfig,
-                   key: jax.Array, have_mask: bool = True, saliency_threshold: float = 0.065) -> dict:
+def encode_targets(extractor, images: np.ndarray, fg: np.ndarray, config: AffCorrsConfig,
+                   key: jax.Array) -> dict:
     """Working-size target crops -> batched target dict (slice with :func:`target_slice`).
 
-    Foreground cells come from ``objs`` when ``have_mask``; otherwise from the extractor's
-    saliency map thresholded at ``saliency_threshold`` (AffCorrs: 0.065), or every cell
-    when the extractor has none.
+    Args:
+      images: ``[B, S, S, 3]``.
+      fg: ``[B, S, S] bool`` the foreground the protocol gives: a given object mask, the
+        saliency foreground (:func:`saliency_foreground`) or a segmenter's mask. It splits
+        the cells into foreground (``k_target`` clusters) and background (``k_target_bg``
+        clusters of every 8th cell), and it is the mask the extractor's ``describe`` sees
+        (the classical descriptors are object-relative), so no other mask reaches them.
+
+    Returns:
+      ``cents [B, Kt, D]``, ``cvalid [B, Kt]``, ``labels [B, P]``, ``image``, ``fg``
+      ``[B, S, S]`` and ``embed [B, E]``.
     """
-    if not have_mask:
-        objs = np.ones_like(np.asarray(objs, bool))
-    desc, embed = extractor.describe(images, objs)
+    fg = np.asarray(fg, bool)
+    desc, embed = extractor.describe(images, fg)
     b, g, _, d = desc.shape
-    if have_mask:
-        fg = cell_masks(objs, g)
-    else:
-        sal = extractor.saliency(images)
-        fg = jnp.ones((b, g, g), bool) if sal is None else jnp.asarray(sal) > saliency_threshold
+    fgc = cell_masks(fg, g)
     flat = prepare(desc, config)
-    cents, cvalid, labels = target_clusters(key, flat, fg.reshape(b, -1), config.k_target,
+    cents, cvalid, labels = target_clusters(key, flat, fgc.reshape(b, -1), config.k_target,
                                             config.k_target_bg, config.kmeans_iters,
-                                            strict=have_mask and config.strict_mask)
+                                            strict=config.strict_mask, tol=config.kmeans_tol)
     return {"cents": cents, "cvalid": cvalid, "labels": labels, "image": jnp.asarray(images),
-            "mask": jnp.asarray(objs, bool), "embed": embed}
+            "fg": jnp.asarray(fg), "embed": embed}
 
 
 def target_slice(tgt: dict, i: int) -> dict:

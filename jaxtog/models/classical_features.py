@@ -2,7 +2,8 @@
 
 Local Lab colour histograms, gradient-orientation histograms (HOG-like, optionally
 measured against the object's principal axis) and object-relative position/shape
-channels; see :class:`ClassicalExtractor`. Registered with
+channels; see :class:`ClassicalExtractor`. Its saliency map (for targets given no mask)
+is :func:`border_contrast_saliency`. Registered with
 :mod:`jaxtog.models.extractors` (which imports this module) as ``"classical"``.
 """
 from __future__ import annotations
@@ -11,6 +12,7 @@ import dataclasses
 import math
 from functools import partial
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -240,8 +242,45 @@ class ClassicalExtractor:
     def __call__(self, images: np.ndarray, masks: np.ndarray) -> jnp.ndarray:
         return self.describe(images, masks)[0]
 
-    def saliency(self, images: np.ndarray) -> None:
-        return None
+    def saliency(self, images: np.ndarray) -> np.ndarray:
+        """No attention to read, so a weight-free stand-in: :func:`border_contrast_saliency`
+        (``[B, S, S, 3] -> [B, S, S]`` in 0..1). It sees only the image."""
+        return border_contrast_saliency(np.asarray(images))
+
+
+def border_contrast_saliency(images: np.ndarray, ring: float = 1 / 32, samples: int = 256,
+                             blur: float = 1 / 64) -> np.ndarray:
+    """Colour distinctiveness from the crop's border: ``[B, S, S, 3] uint8`` -> ``[B, S, S]``.
+
+    A crop centred on an object shows mostly background along its border (the usual
+    boundary prior of salient-object detection). For each of the four sides, every
+    pixel's Lab distance to the nearest of that side's ring pixels (``ring`` x S wide, at
+    most ``samples`` of them) is taken; the four maps are averaged, so an object reaching
+    one side still stands out against the other three. The mean is blurred (sigma
+    ``blur`` x S) and min-max scaled per image. Uses no mask, label or learned weight.
+    """
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images must be [B, S, S, 3], got shape {images.shape}")
+    b, h, w, _ = images.shape
+    r = max(2, int(round(ring * min(h, w))))
+    sigma = max(0.5, blur * min(h, w))
+    out = np.zeros((b, h, w), np.float32)
+    for i, img in enumerate(images):
+        lab = np.asarray(rgb_to_lab(jnp.asarray(img)), np.float32)
+        lab = cv2.GaussianBlur(lab, (0, 0), 1.0)
+        flat = lab.reshape(-1, 3)
+        sq = np.sum(flat * flat, -1)
+        maps = []
+        for side in (lab[:r], lab[-r:], lab[:, :r], lab[:, -r:]):
+            ref = side.reshape(-1, 3)
+            ref = ref[np.linspace(0, len(ref) - 1, min(samples, len(ref))).astype(int)]
+            d2 = sq[:, None] + np.sum(ref * ref, -1)[None] - 2.0 * flat @ ref.T
+            maps.append(np.sqrt(np.maximum(d2.min(1), 0.0)))
+        m = cv2.GaussianBlur(np.mean(maps, 0).reshape(h, w).astype(np.float32), (0, 0), sigma)
+        lo, hi = float(m.min()), float(m.max())
+        out[i] = (m - lo) / max(hi - lo, 1e-6)
+    return out
 
 
 def _distance_to_border(masks: jnp.ndarray, iters: int) -> jnp.ndarray:
