@@ -39,6 +39,13 @@ def _panel(image: np.ndarray, title: str, note: str = "") -> np.ndarray:
     return out
 
 
+def _spotlight(image: np.ndarray, mask: np.ndarray, dim: float = 0.4) -> np.ndarray:
+    """The image darkened outside ``mask`` (so a region shows whatever the objects' colours)."""
+    out = image.astype(np.float32)
+    out[~mask] *= dim
+    return out.astype(np.uint8)
+
+
 def draw_result(image: np.ndarray, res, min_side: int = 320) -> np.ndarray:
     """The six panels of an :class:`~jaxtog.ostog.OSTOGResult` on ``image``, 3 x 2."""
     import cv2
@@ -65,13 +72,15 @@ def draw_result(image: np.ndarray, res, min_side: int = 320) -> np.ndarray:
     p1 = _panel(p1, PANEL_TITLES[0], f"{n} segments")
     if res.chosen_segment >= 0:
         i = res.chosen_segment
-        p2 = viz.draw_boxes(viz.overlay_masks(base, masks[i:i + 1], [MATCH_COLOR]), segs.boxes[i:i + 1] * s,
+        p2 = viz.draw_boxes(viz.overlay_masks(_spotlight(base, masks[i]), masks[i:i + 1], [MATCH_COLOR], alpha=0.3),
+                            segs.boxes[i:i + 1] * s,
                             [f"{res.object_name} d={res.match_distances[i]:.2f}"], [MATCH_COLOR], thickness=2)
         p2 = _panel(p2, PANEL_TITLES[1], f"reference turned {res.rotation} deg")
     else:
         p2 = _panel(base, PANEL_TITLES[1], res.status)
     if res.task_region is not None:
-        p3 = viz.overlay_masks(base, up(res.task_region)[None], [REGION_COLOR], alpha=0.55)
+        region = up(res.task_region)
+        p3 = viz.overlay_masks(_spotlight(base, region), region[None], [REGION_COLOR], alpha=0.45)
         p3 = _panel(p3, PANEL_TITLES[2], f"{res.task_name}: {res.constraint or 'whole object'!s}")
     else:
         p3 = _panel(base, PANEL_TITLES[2], "no region")

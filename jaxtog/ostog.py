@@ -331,11 +331,14 @@ class OSTOG:
     def from_workdirs(cls, segmenter: str | Path, matcher: str | Path, grasp_detector: str | Path,
                       database: Database | str | Path, extractor: Any = "classical", **kw) -> "OSTOG":
         """The trained sub-models of three training workdirs (:mod:`jaxtog.ostog_models`);
-        ``kw`` as in ``__init__``."""
+        ``kw`` as in ``__init__``. The detectors' own score cuts are set to the pipeline's
+        thresholds, so no candidate above them is lost inside the model."""
         from jaxtog.ostog_models import GraspDetectorPredictor, MatcherEmbedder, SegmenterPredictor
         emb = MatcherEmbedder.from_workdir(matcher)
-        return cls(SegmenterPredictor.from_workdir(segmenter), emb, GraspDetectorPredictor.from_workdir(grasp_detector),
-                   database, extractor, embed_reference=emb.embed_references, **kw)
+        seg = SegmenterPredictor.from_workdir(segmenter, score_threshold=kw.get("segment_threshold", SEGMENT_THRESHOLD))
+        grasps = GraspDetectorPredictor.from_workdir(grasp_detector,
+                                                     score_threshold=kw.get("grasp_threshold", GRASP_THRESHOLD))
+        return cls(seg, emb, grasps, database, extractor, embed_reference=emb.embed_references, **kw)
 
     # ------------------------------------------------------------------ names
     def check_question(self, object_name: str, task_name: str) -> None:

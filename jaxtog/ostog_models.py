@@ -79,8 +79,11 @@ class _Detector:
         self.step: int | None = None
 
     @classmethod
-    def _build(cls, model_cls: type, config_cls: type, workdir: str | Path, step: int | None):
+    def _build(cls, model_cls: type, config_cls: type, workdir: str | Path, step: int | None,
+               score_threshold: float | None = None):
         config = config_from_section(config_cls, read_config(workdir), str(Path(workdir) / "config.json"))
+        if score_threshold is not None:     # the model's own cut (inside detect), replacing the config's
+            config = config.replace(detection_score_threshold=float(score_threshold))
         variables, step = restore_variables(workdir, step)
         pred = cls(model_cls(config), variables)
         pred.workdir, pred.step = Path(workdir), step
@@ -128,9 +131,12 @@ class SegmenterPredictor(_Detector):
     _map = staticmethod(_map_segments)
 
     @classmethod
-    def from_workdir(cls, workdir: str | Path, step: int | None = None) -> "SegmenterPredictor":
+    def from_workdir(cls, workdir: str | Path, step: int | None = None,
+                     score_threshold: float | None = None) -> "SegmenterPredictor":
+        """Config + checkpoint ``step`` (default latest) of a workdir; ``score_threshold``
+        replaces the config's ``detection_score_threshold``."""
         from jaxtog.models.mask_rcnn import MaskRCNN, MaskRCNNConfig
-        return cls._build(MaskRCNN, MaskRCNNConfig, workdir, step)
+        return cls._build(MaskRCNN, MaskRCNNConfig, workdir, step, score_threshold)
 
 
 class GraspDetectorPredictor(_Detector):
@@ -143,9 +149,12 @@ class GraspDetectorPredictor(_Detector):
     _map = staticmethod(_map_grasps)
 
     @classmethod
-    def from_workdir(cls, workdir: str | Path, step: int | None = None) -> "GraspDetectorPredictor":
+    def from_workdir(cls, workdir: str | Path, step: int | None = None,
+                     score_threshold: float | None = None) -> "GraspDetectorPredictor":
+        """Config + checkpoint ``step`` (default latest) of a workdir; ``score_threshold``
+        replaces the config's ``detection_score_threshold``."""
         from jaxtog.models.grasp_rcnn import GraspRCNN, GraspRCNNConfig
-        return cls._build(GraspRCNN, GraspRCNNConfig, workdir, step)
+        return cls._build(GraspRCNN, GraspRCNNConfig, workdir, step, score_threshold)
 
 
 class MatcherEmbedder:

@@ -95,3 +95,11 @@ def test_eval_ostog_bad_names_exit_2_listing_the_known(scene_and_models, capsys)
     assert ostog.main(_args(data, image, wds, root / "x.png", "mug", "juggling")) == 2
     assert "known tasks: transport, handover" in capsys.readouterr().err
     assert not (root / "x.png").exists()
+
+
+def test_detector_workdirs_take_the_pipeline_threshold(scene_and_models):
+    from jaxtog.ostog_models import GraspDetectorPredictor, SegmenterPredictor
+    _, _, wds, _ = scene_and_models
+    assert SegmenterPredictor.from_workdir(wds["segmenter"]).config.detection_score_threshold == 0.0
+    p = GraspDetectorPredictor.from_workdir(wds["grasp"], score_threshold=0.7)
+    assert p.config.detection_score_threshold == 0.7 and p.step == 0
