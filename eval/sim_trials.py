@@ -377,10 +377,11 @@ def _batch_sizes(text: str | int) -> list[int]:
 
 
 def benchmark(args: argparse.Namespace) -> dict:
-    """MJX trials/s at each ``--batch`` size (compile excluded) in one padded layout, and
-    at the largest size grouped by layout (``--layout-groups``), vs CPU MuJoCo on all
-    cores with the same trials and the same verdict; ``--baseline-set`` runs a second
-    trial configuration on the same trials (the settings before a change) beside it."""
+    """MJX trials/s at each ``--batch-sweep`` size (compile excluded) in one padded layout,
+    and at the largest size grouped by layout (``--layout-groups`` > 1), vs CPU MuJoCo on
+    all cores with the same trials and the same verdict. ``--baseline-set`` (the settings
+    before a change) and each ``--compare`` run another trial configuration on the same
+    trials at the first size, beside it; ``--profile-step`` splits one step into stages."""
     import jax
     from sim import trial_bench as tb
     rng = np.random.default_rng(args.seed)
