@@ -15,7 +15,8 @@ def shapes_run(tmp_path_factory):
     c["data"].update(shape_categories=6, shapes_per_category=40)
     c["train"].update(steps=150, log_every=25)
     c["eval"].update(umd="none", at_start=True)
-    return tm.run(c, tmp_path_factory.mktemp("matcher"), progress=False)
+    wd = tmp_path_factory.mktemp("matcher")
+    return {**tm.run(c, wd, progress=False), "workdir": wd}
 
 
 def test_triplet_loss_falls(shapes_run):
@@ -33,6 +34,32 @@ def test_known_accuracy_rises_above_chance(shapes_run):
     assert after["mixed"] > before["mixed"]
     assert set(after["known_categories"]) | set(after["novel_categories"]) == set(tm.SHAPES[:6])
     assert after["queries"] == after["known_queries"] + after["novel_queries"] > 0
+
+
+def test_eval_matcher_on_the_saved_workdir_repeats_the_final_table(shapes_run, capsys):
+    """eval.matcher rebuilds the split from config.json and restores the checkpoint
+    (jaxtog.workdir): the same numbers as training's own final evaluation."""
+    from eval import matcher as em
+    wd = shapes_run["workdir"]
+    assert em.main(["--workdir", str(wd), "--out", str(wd / "again.json")]) == 0
+    import json
+    again = json.loads((wd / "again.json").read_text())["shapes"]
+    final = shapes_run["final"]["shapes"]
+    for k in ("known", "novel", "mixed", "known_vs_novel", "queries"):
+        assert again[k] == pytest.approx(final[k], abs=1e-6), k
+    assert "one-shot matching accuracy" in capsys.readouterr().out
+
+
+def test_backbone_extractor_loads_the_matcher_workdir(shapes_run):
+    """jaxtog.models.embedder.load_embedder (the library reads the workdir itself)."""
+    from jaxtog.models.extractors import make_extractor
+    ext = make_extractor("backbone", workdir=str(shapes_run["workdir"]), size=32, input_size=64, level="C4")
+    images = np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+    masks = np.ones((2, 32, 32), bool)
+    desc = np.asarray(ext(images, masks))
+    assert desc.shape[0] == 2 and desc.ndim == 4 and np.all(np.isfinite(desc))
+    norms = np.linalg.norm(desc, axis=-1)
+    assert np.all((np.abs(norms - 1) < 1e-4) | (norms == 0)) and (norms > 0).mean() > 0.5
 
 
 class _Tiny(nn.Module):
