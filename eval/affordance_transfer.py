@@ -26,7 +26,8 @@ from jaxtog.affordances import UMD_AFFORDANCES
 from jaxtog.metrics.affordance import mask_iou, weighted_f_measure
 from jaxtog.models import affcorrs as ac
 
-CHUNK = 32          # references per jitted call (padded): one compiled shape
+CHUNK = 32          # references per jitted call (padded) ...
+SMALL_CHUNK = 8     # ... or this many for a target's last few: two compiled shapes
 PART_CHUNK = 64     # reference parts per k-means call (padded)
 
 MASK_PROTOCOLS = {
@@ -291,13 +292,16 @@ def run_transfers(refs: dict, tgt: dict, jobs: list[tuple[int, int, int, int]], 
     done = 0
     for j, lst in sorted(by_target.items()):
         t = {k: v[j] for k, v in tgt.items() if k in ("cents", "cvalid", "labels", "image")}
-        for c in range(0, len(lst), CHUNK):
-            chunk = lst[c:c + CHUNK]
+        c = 0
+        while c < len(lst):
+            size = CHUNK if len(lst) - c > CHUNK - SMALL_CHUNK else SMALL_CHUNK
+            chunk = lst[c:c + size]
+            c += size
             idx = np.array([(i, r, k) for i, _, k, r in chunk])
-            pad = CHUNK - len(chunk)
+            pad = size - len(chunk)
             idx = np.concatenate([idx, np.repeat(idx[:1], pad, 0)]) if pad else idx
             i_, r_, k_ = idx.T
-            ref = {"desc": refs["desc"][i_, r_], "valid": np.ones((CHUNK, refs["desc"].shape[2]), bool),
+            ref = {"desc": refs["desc"][i_, r_], "valid": np.ones((size, refs["desc"].shape[2]), bool),
                    "part": refs["part"][i_, r_, k_],
                    "part_cents": refs["part_cents"][i_, r_, k_], "part_cvalid": refs["part_cvalid"][i_, r_, k_]}
             if config.contrast:
