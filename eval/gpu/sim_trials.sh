@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 5 on the GPU machine. Two parts, each fits one call (they share the dataset and the
+# Issues 5 and 16 on the GPU machine. Each mode fits one call (they share the dataset and the
 # compile cache when the machine stays warm between them):
 #   bash eval/gpu/sim_trials.sh gsmr [SCENES] [GSMR_STEPS] [CONFIG] [MAX_TRAIN_SECONDS] [PRESENTATIONS] [SCORE_THRESHOLD]
 #       build scenes, train GSMR-CNN image-wise, then Table III (its grasps executed in MJX)
