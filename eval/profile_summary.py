@@ -16,9 +16,16 @@ GPU in the "XLA Ops" line and on the CPU in the client thread) is given
   primitive (``gather``, ``scatter-add`` ...: code with no module or scope);
 * a *pass*: "backward" when its ``op_name`` is under a ``transpose(...)`` (JAX's VJP).
 
-and the time is summed per kind, per component, per pass and per op, divided by
-``--steps`` (the number of steps the trace covers). Used by ``eval.bench_gsmr --profile``
-and the MJX profile in ``eval/gpu/``; also a command of its own.
+* a *scope*: the innermost of :data:`SCOPES` (the ``jax.named_scope`` names of the speed
+  levers: ``group_norm``, ``roi_align``, ``nms`` ...) on its ``op_name``, else its
+  component; with the pass, so a lever's forward and backward time read directly.
+
+and the time is summed per kind, per component, per pass, per scope and per op, divided
+by ``--steps`` (the number of steps the trace covers). :func:`compare` sets two summaries
+side by side (a baseline and a variant). :func:`matmul_costs` counts, from a module's
+HLO alone (no device), the FLOPs and operand bytes of every convolution and dot by
+component and pass. Used by ``eval.bench_gsmr --profile`` and the MJX profile in
+``eval/gpu/``; also a command of its own.
 """
 from __future__ import annotations
 
@@ -40,6 +47,11 @@ _META_LINE = re.compile(r"source_line=(\d+)")
 _TARGET = re.compile(r'custom_call_target="([^"]*)"')
 
 CONTROL_OPS = ("while", "conditional", "call", "async-start", "async-done")
+SCOPES = ("group_norm", "roi_align", "nms", "proposals", "select_detections", "rpn_loss", "label_anchors",
+          "sample_rois", "mask_targets", "grasp_targets")
+_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4,
+                "f32": 4, "s64": 8, "u64": 8, "f64": 8}
+_ARRAY = re.compile(r"([a-z]+\d*)\[([\d,]*)\]")
 KIND_ORDER = ("scatter", "conv", "matmul", "gather", "sort", "reduce", "while", "copy", "elementwise", "other")
 
 
@@ -59,7 +71,7 @@ def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
             if c is not None and "=" not in line.split("{")[0]:
                 comp = c.group(1)
             continue
-        name, _, opcode, rest = m.groups()
+        name, shape, opcode, rest = m.groups()
         calls = []
         for cm in _CALLS.finditer(rest):
             calls += [s.strip().lstrip("%") for s in cm.group(1).split(",") if s.strip()]
@@ -69,7 +81,10 @@ def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
         tg = _TARGET.search(rest)
         instrs[name] = {"opcode": opcode, "computation": comp, "calls": calls,
                         "op_name": op.group(1) if op else "", "file": f.group(1) if f else "",
-                        "line": int(ln.group(1)) if ln else 0, "target": tg.group(1) if tg else ""}
+                        "line": int(ln.group(1)) if ln else 0, "target": tg.group(1) if tg else "",
+                        "shape": shape, "operands": [o.strip().split(" ")[-1].lstrip("%")
+                                                     for o in rest.split(")")[0].split(",") if o.strip()],
+                        "attrs": rest}
     return instrs
 
 
@@ -140,6 +155,15 @@ def _short(path: str) -> str:
     return "/".join(parts[-2:])
 
 
+def scope(op_name: str) -> str:
+    """The innermost :data:`SCOPES` name on ``op_name``, else :func:`component`."""
+    for seg in reversed(op_name.split("/")):
+        name = seg.split("(")[-1].rstrip(")")     # "transpose(jvp(roi_align))" -> "roi_align"
+        if name in SCOPES:
+            return name
+    return component(op_name)
+
+
 def component(op_name: str) -> str:
     """See the module docstring."""
     segs = [s for s in op_name.split("/") if s and "(" not in s and not s.startswith("jit")]
@@ -206,7 +230,7 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
     comps = _by_computation(instrs)
     evs = op_events(read_trace(trace_dir), instrs)
     steps = max(int(steps), 1)
-    by_kind, by_file, by_pass, by_op = (collections.Counter() for _ in range(4))
+    by_kind, by_file, by_pass, by_op, by_scope = (collections.Counter() for _ in range(5))
     meta: dict[str, tuple[str, str, str]] = {}
     nested = collections.Counter()
     for name, dur in evs:
@@ -222,14 +246,17 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
         ms = dur / 1000.0 / steps
         by_kind[kind] += ms
         by_file[component(ins["op_name"])] += ms
-        by_pass["backward" if "transpose(" in ins["op_name"] else "forward/other"] += ms
+        backward = "transpose(" in ins["op_name"]
+        by_pass["backward" if backward else "forward/other"] += ms
+        by_scope[f"{scope(ins['op_name'])} ({'bwd' if backward else 'fwd'})"] += ms
         by_op[name] += ms
     total = sum(by_kind.values())
     ops = [{"op": n, "ms": round(t, 3), "share": t / total if total else 0.0, "kind": meta[n][0],
             "source": meta[n][1], "module": meta[n][2]} for n, t in by_op.most_common(top)]
     rnd = lambda c: {k: round(v, 3) for k, v in c.most_common()}
     return {"device_ms_per_step": round(total, 3), "op_events": len(evs), "steps": steps,
-            "by_kind_ms": rnd(by_kind), "by_component_ms": rnd(by_file), "loops_ms": rnd(nested), "by_pass_ms": rnd(by_pass), "top_ops": ops}
+            "by_kind_ms": rnd(by_kind), "by_component_ms": rnd(by_file), "loops_ms": rnd(nested),
+            "by_pass_ms": rnd(by_pass), "by_scope_ms": rnd(by_scope), "top_ops": ops}
 
 
 def format_summary(s: dict[str, Any], title: str = "profile") -> str:
@@ -237,9 +264,10 @@ def format_summary(s: dict[str, Any], title: str = "profile") -> str:
     tot = s["device_ms_per_step"] or 1e-9
     lines = [f"== {title}: {s['device_ms_per_step']:.2f} ms of op time per step "
              f"({s['op_events']} op events over {s['steps']} steps)"]
-    for key, label in (("by_kind_ms", "kind"), ("by_pass_ms", "pass"), ("by_component_ms", "component")):
+    for key, label in (("by_kind_ms", "kind"), ("by_pass_ms", "pass"), ("by_component_ms", "component"),
+                       ("by_scope_ms", "scope")):
         lines.append(f"-- by {label}")
-        for k, v in list(s[key].items())[:14]:
+        for k, v in list(s.get(key, {}).items())[:14]:
             lines.append(f"   {k:<42s} {v:9.2f} ms  {100 * v / tot:5.1f} %")
     lines.append("-- top ops")
     for o in s["top_ops"]:
@@ -248,10 +276,99 @@ def format_summary(s: dict[str, Any], title: str = "profile") -> str:
     return "\n".join(lines)
 
 
+def compare(base: dict[str, Any], other: dict[str, Any], key: str = "by_scope_ms",
+            top: int = 16) -> list[tuple[str, float, float]]:
+    """``(name, base ms, other ms)`` of the entries of two summaries, largest change first."""
+    a, b = base.get(key, {}), other.get(key, {})
+    rows = [(k, float(a.get(k, 0.0)), float(b.get(k, 0.0))) for k in set(a) | set(b)]
+    rows.sort(key=lambda r: -abs(r[1] - r[2]))
+    total = ("total", float(base["device_ms_per_step"]), float(other["device_ms_per_step"]))
+    return [total] + rows[:top]
+
+
+# ============================================================================ arithmetic of a module
+def _dims(shape: str) -> tuple[str, list[int]] | None:
+    m = _ARRAY.search(shape)
+    if m is None:
+        return None
+    return m.group(1), [int(d) for d in m.group(2).split(",") if d]
+
+
+def _nbytes(shape: str) -> int:
+    """Bytes of an HLO type string (tuples: every element)."""
+    total = 0
+    for dt, dims in _ARRAY.findall(shape):
+        n = 1
+        for d in (int(x) for x in dims.split(",") if x):
+            n *= d
+        total += n * _DTYPE_BYTES.get(dt, 4)
+    return total
+
+
+def _prod(xs) -> int:
+    out = 1
+    for x in xs:
+        out *= x
+    return out
+
+
+def _op_flops(ins: dict[str, Any], instrs: dict[str, dict[str, Any]]) -> float | None:
+    """2 x multiply-adds of a convolution or dot (None if its shapes cannot be read)."""
+    out = _dims(ins["shape"])
+    if out is None or len(ins["operands"]) < 2:
+        return None
+    lhs, rhs = (instrs.get(o) for o in ins["operands"][:2])
+    if lhs is None or rhs is None:
+        return None
+    if ins["opcode"] == "dot":
+        m = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", ins["attrs"])
+        ldims = _dims(lhs["shape"])
+        if ldims is None:
+            return None
+        k = _prod(ldims[1][int(i)] for i in m.group(1).split(",") if i) if m else 1
+        return 2.0 * _prod(out[1]) * k
+    m = re.search(r"dim_labels=\w+_(\w+)->", ins["attrs"])
+    rdims = _dims(rhs["shape"])
+    if m is None or rdims is None:
+        return None
+    labels = m.group(1)
+    spatial = _prod(rdims[1][i] for i, ch in enumerate(labels) if ch.isdigit())
+    cin = rdims[1][labels.index("i")]
+    return 2.0 * _prod(out[1]) * spatial * cin
+
+
+def matmul_costs(hlo_text: str) -> dict[str, Any]:
+    """FLOPs and bytes (operands + result, each once) of every convolution and dot of an
+    HLO module, summed by component and pass, and in total. Read it from the module
+    *before* optimisation (``lowered.as_text(dialect="hlo", debug_info=True)``), where each
+    op still carries its ``op_name`` and nothing is fused or rewritten to a library call.
+    The bytes are a floor for these ops alone: what they move if every other op were fused
+    into them."""
+    instrs = parse_hlo(hlo_text)
+    by = collections.defaultdict(lambda: [0.0, 0.0])
+    total_f = total_b = 0.0
+    for ins in instrs.values():
+        if ins["opcode"] not in ("convolution", "dot"):
+            continue
+        f = _op_flops(ins, instrs)
+        if f is None:
+            continue
+        b = _nbytes(ins["shape"]) + sum(_nbytes(instrs[o]["shape"]) for o in ins["operands"][:2] if o in instrs)
+        key = f"{scope(ins['op_name'])} ({'bwd' if 'transpose(' in ins['op_name'] else 'fwd'})"
+        by[key][0] += f
+        by[key][1] += b
+        total_f += f
+        total_b += b
+    rows = sorted(by.items(), key=lambda kv: -kv[1][0])
+    return {"flops": total_f, "bytes": total_b,
+            "by_scope": {k: {"flops": v[0], "bytes": v[1]} for k, v in rows}}
+
+
 def profile_calls(jitted, args: tuple, out_dir: str, name: str, n: int, carry: int | None = None):
     """Trace ``n`` calls of the (already compiled) ``jitted(*args)`` into ``out_dir/name``,
     write its compiled HLO beside the trace, and return ``(args, summary)``:
-    :func:`summarize` of the trace (its table goes to stderr).
+    :func:`summarize` of the trace (its table goes to stderr). ``jitted`` is a jitted
+    function or an already compiled one (``jax.stages.Compiled``).
     ``carry``: the index of a donated argument that each call's first output replaces
     (the train state)."""
     import jax
@@ -259,7 +376,8 @@ def profile_calls(jitted, args: tuple, out_dir: str, name: str, n: int, carry: i
     d = Path(out_dir) / name
     d.mkdir(parents=True, exist_ok=True)
     # The HLO first (a compile-cache hit), before donation consumes the arguments.
-    hlo = jitted.lower(*args).compile().as_text()
+    hlo = jitted.as_text() if hasattr(jitted, "cost_analysis") and not hasattr(jitted, "lower") \
+        else jitted.lower(*args).compile().as_text()
     (d / "module.hlo.txt.gz").write_bytes(gzip.compress(hlo.encode()))
     args = list(args)
     with jax.profiler.trace(str(d), create_perfetto_trace=True):

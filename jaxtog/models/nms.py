@@ -78,6 +78,7 @@ def _pack(keep: jax.Array, nw: int) -> jax.Array:
     return jnp.sum(jnp.where(k, bits[None, :], jnp.uint32(0)), axis=1, dtype=jnp.uint32)
 
 
+@jax.named_scope("nms")   # names its ops in profiles (eval.profile_summary)
 def greedy_keep(boxes: jax.Array, valid: jax.Array, iou_threshold: float,
                 max_rounds: int | None = None, impl: str = "fixed_point",
                 unrolled_rounds: int = UNROLLED_ROUNDS, return_rounds: bool = False):

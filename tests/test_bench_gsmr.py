@@ -1,0 +1,115 @@
+"""The speed benchmark's own logic, without a device run: the variant plan, the FLOP count
+of convolutions and dots from HLO (hand-computed), the lever names of profiles, the
+comparisons and table of a result, the parameters cast once for inference."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eval import bench_gsmr, bench_report, profile_summary
+
+
+def test_plan_orders_configs_variants_and_components():
+    defined = bench_gsmr.parse_defines(["rpn96=model.rpn_channels=96;model.fc_dim=512"])
+    assert defined == {"rpn96": ("model.rpn_channels=96", "model.fc_dim=512")}
+    plan = bench_gsmr.parse_plan("base,all,@components,quick:all,rpn96", "paper", defined)
+    assert [(c, v) for c, v, _ in plan] == [("paper", "base"), ("paper", "all"), ("@", "components"),
+                                           ("quick", "all"), ("paper", "rpn96")]
+    assert set(plan[1][2]) == {"model.norm_impl=fused", "model.roi_align_impl=gather_f32",
+                               "model.nms_impl=packed", "model.proposal_topk=per_level"}
+    assert bench_gsmr.parse_plan("@components", "paper", {})[0][:2] == ("paper", "base")
+    with pytest.raises(SystemExit, match="unknown variant 'fast'"):
+        bench_gsmr.parse_plan("base,fast", "paper", {})
+    with pytest.raises(SystemExit, match="--define"):
+        bench_gsmr.parse_defines(["no_items"])
+
+
+def test_every_variant_is_a_valid_model_config():
+    from train import gsmr
+    for name, overrides in bench_gsmr.VARIANTS.items():
+        config = gsmr.load_config("paper")
+        for item in overrides:
+            gsmr.apply_override(config, item)
+        gsmr.model_config(config)          # raises on an unknown or ill-typed field
+
+
+def test_matmul_costs_count_convolutions_and_dots_by_lever_and_pass():
+    b, h, w, cin, cout, k = 2, 8, 8, 3, 4, 5
+
+    def f(x, wt, m):
+        with jax.named_scope("roi_align"):
+            y = jax.lax.conv_general_dilated(x, wt, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return jnp.sum(y @ m)
+
+    args = (jnp.zeros((b, h, w, cin), jnp.bfloat16), jnp.zeros((3, 3, cin, cout), jnp.bfloat16),
+            jnp.zeros((cout, k), jnp.bfloat16))
+    lowered = jax.jit(jax.grad(f, argnums=(0, 1, 2))).lower(*args)
+    got = profile_summary.matmul_costs(lowered.as_text(dialect="hlo", debug_info=True))
+    conv = 2 * b * h * w * cout * 9 * cin          # every tap counted, padding included
+    dot = 2 * b * h * w * cout * k
+    # Forward: one conv, one dot. Backward: conv data + weight gradients, dot's two.
+    assert got["by_scope"]["roi_align (fwd)"]["flops"] == conv
+    assert got["by_scope"]["roi_align (bwd)"]["flops"] == 2 * conv
+    assert got["flops"] == 3 * conv + 2 * dot
+    fwd_bytes = 2 * (b * h * w * cin + 9 * cin * cout + b * h * w * cout)
+    assert got["by_scope"]["roi_align (fwd)"]["bytes"] == fwd_bytes
+
+
+def test_profile_scopes_name_the_levers():
+    assert profile_summary.scope("jit(step)/transpose(jvp(GSMRCNN))/backbone/layer1_block0/bn1/group_norm/gn/mul") \
+        == "group_norm"
+    assert profile_summary.scope("jit(step)/jvp(GSMRCNN)/proposals/vmap(nms)/while/body/reduce_or") == "nms"
+    assert profile_summary.scope("jit(step)/jvp(GSMRCNN)/fpn/output2/conv_general_dilated") == "fpn"
+
+
+def _run(variant, ips, losses, **kw):
+    return {"config": "paper", "variant": variant, "overrides": [], "images_per_s": ips, "loss_trace": losses,
+            "flops_per_image": 5e11, "step": {"median_ms": 3200 / ips, "p10_ms": 3100 / ips, "p90_ms": 3300 / ips},
+            "compile_s": 100.0, "warmup_s": [2.0], "params_m": 72.3, **kw}
+
+
+def test_comparisons_and_table_of_a_result():
+    result = {"device": "1 x NVIDIA H100 80GB HBM3", "batch_size": 32, "image_size": [480, 640],
+              "ceilings": {"matmul_bf16_tflops": 750.0, "copy_gb_s": 2900.0, "datasheet_bf16_tflops": 989.4,
+                           "datasheet_gb_s": 3350.0},
+              "torchvision": {"eager": {"images_per_s": 25.0, "step": {"median_ms": 1280, "p10_ms": 1270, "p90_ms": 1300},
+                                        "warmup_s": [9.0], "loss": 2.2},
+                              "compile": {"setting": "compile", "skipped": "not run: 60 s left"}},
+              "variants": [_run("base", 300.0, [4.0, 3.5, 3.0], init_s=31.0),
+                           _run("all", 450.0, [4.0, 3.5, 3.03]),
+                           {"config": "quick", "variant": "all", "skipped": "skipped quick:all: needs ~120 s, 40 s left"}],
+              "detect_b1": [{"config": "paper", "variant": "base", "params": "float32", "compile_s": 20.0,
+                             "latency": {"median_ms": 8.2, "p10_ms": 8.1, "p90_ms": 8.4}}],
+              "skipped": ["skipped quick:all: needs ~120 s, 40 s left"]}
+    bench_report.add_comparisons(result)
+    base, fast = result["variants"][:2]
+    assert base["vs_base"] == 1.0 and fast["vs_base"] == pytest.approx(1.5)
+    assert fast["loss_max_rel_diff_vs_base"] == pytest.approx(0.01)
+    assert fast["vs_torchvision"] == {"eager": pytest.approx(18.0)}
+    assert fast["tflops_per_s"] == pytest.approx(225.0)          # 5e11 x 450 / 1e12
+    assert fast["fraction_of_measured_peak"] == pytest.approx(0.3)
+    text = bench_report.format_table(result)
+    assert "paper:all" in text and "450.0" in text and "30/23%" in text
+    assert "not run: 60 s left" in text and "skipped quick:all" in text and "8.20" in text
+
+
+def test_inference_params_cast_what_the_layers_cast_and_keep_the_rest():
+    from jaxtog.models.gsmr import init_variables, tiny_config
+    shapes = jax.eval_shape(lambda k: init_variables(tiny_config(dtype="bfloat16"), k), jax.random.key(0))
+    params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes["params"])
+    cast = bench_gsmr.inference_params(params, jnp.bfloat16)
+    flat = {"/".join(getattr(k, "key", str(k)) for k in path): a.dtype
+            for path, a in jax.tree_util.tree_flatten_with_path(cast)[0]}
+    assert flat["backbone/conv1/kernel"] == jnp.bfloat16
+    assert flat["fpn/output2/kernel"] == jnp.bfloat16 and flat["fpn/output2/bias"] == jnp.bfloat16
+    assert flat["box_head/fc1/kernel"] == jnp.bfloat16
+    assert flat["backbone/bn1/gn/scale"] == np.float32 and flat["mask_head/norm1/bias"] == np.float32
+    assert flat["box_head/cls/kernel"] == np.float32 and flat["grasp_head/grasp/bias"] == np.float32
+
+
+def test_budget_skips_what_would_not_finish():
+    import time
+    b = bench_gsmr.Budget(time.time() + 50)
+    assert b.skip(10, "x") is None
+    assert "needs ~100 s" in b.skip(100, "paper:all")
+    assert bench_gsmr.Budget(None).skip(1e9, "y") is None
