@@ -40,9 +40,6 @@ import numpy as np
 from jaxtog.predict import boxes_to_input, grasps_to_input, letterbox, map_detections
 from jaxtog.workdir import read_config, restore_variables
 
-REFERENCE_STREAM = "reference"       # train.matcher's extra collection of the frozen stream
-
-
 def config_from_section(cls: type, config: Mapping[str, Any], where: str) -> Any:
     """``cls(**config["model"])`` with JSON lists as tuples; a missing section or an
     unknown field is a ValueError naming ``where`` and the known fields."""
@@ -177,24 +174,25 @@ class MatcherEmbedder:
 
     @classmethod
     def from_workdir(cls, workdir: str | Path, step: int | None = None) -> "MatcherEmbedder":
-        from jaxtog.models.embedder import Embedder
+        """The matcher of a ``train.matcher`` workdir (model from
+        :func:`jaxtog.models.embedder.embedder_from_config`), with its reference stream."""
+        from jaxtog.models.embedder import REFERENCE_COLLECTION, embedder_from_config
         where = str(Path(workdir) / "config.json")
         config = read_config(workdir)
         mc = config.get("model")
-        if not isinstance(mc, Mapping) or "trunk" not in mc:
-            raise ValueError(f"{where}: needs a 'model' section with 'trunk' (a train.matcher run)")
-        dtypes = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-        if mc.get("dtype", "float32") not in dtypes:
-            raise ValueError(f"{where}: model.dtype must be one of {sorted(dtypes)}, got {mc.get('dtype')!r}")
-        model = Embedder(trunk=mc["trunk"], embed_dim=mc.get("embed_dim"), norm=mc.get("norm", "group"),
-                         dtype=dtypes[mc.get("dtype", "float32")])
+        if not isinstance(mc, Mapping):
+            raise ValueError(f"{where}: needs a 'model' section (a train.matcher run)")
+        try:
+            model = embedder_from_config(mc)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
         size = (config.get("data") or {}).get("segment_size")
         if not isinstance(size, int) or size < 8:
             raise ValueError(f"{where}: needs data.segment_size (the matcher's segment side), got {size!r}")
         raw, step = restore_variables(workdir, step)
-        variables = {k: v for k, v in raw.items() if k != REFERENCE_STREAM}
-        frozen = (config.get("loss") or {}).get("reference_stream") == "frozen" and REFERENCE_STREAM in raw
-        ref = {**variables, "params": raw[REFERENCE_STREAM]} if frozen else None
+        variables = {k: v for k, v in raw.items() if k != REFERENCE_COLLECTION}
+        frozen = (config.get("loss") or {}).get("reference_stream") == "frozen" and REFERENCE_COLLECTION in raw
+        ref = {**variables, "params": raw[REFERENCE_COLLECTION]} if frozen else None
         out = cls(model, variables, size, ref)
         out.workdir, out.step = Path(workdir), step
         return out
