@@ -5,7 +5,6 @@ config.json + an orbax checkpoint; the segmenter's mask logits set to fill each 
 dataset's own database, answers with a stated outcome and draws the six panels, not that
 the answer is right (the reasoning is tested with fakes in tests/test_ostog.py).
 """
-import dataclasses
 import json
 import os
 
