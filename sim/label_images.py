@@ -5,13 +5,21 @@ to rectangle files (:func:`project_grasps`, :func:`written_grasps`,
 :func:`grasp_corners_text`), widened to the object's visible mask where an oblique view
 shows its sides (:func:`fit_to_mask`), and checked against the instance map
 (:func:`check_grasps`); :func:`subsample` picks the labels kept of those that pass.
+:func:`geom_luts` turns a render's geom ids into the dataset's label images (instance,
+class, part and affordance maps).
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
+from jaxtog.affordances import affordance_id
 from jaxtog.geometry import corners_to_grasp, grasp_to_corners
 from sim.labels import Grasps3D
+
+if TYPE_CHECKING:
+    from sim.scene import SceneSpec
 
 CORNER_DECIMALS = 3      # rectangle files carry 3 decimals; labels are checked as written
 
@@ -164,3 +172,34 @@ def subsample(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     if n <= k:
         return np.arange(n)
     return np.sort(rng.choice(n, k, replace=False))
+
+
+def part_code(instance_id: int | np.ndarray, part_index: int | np.ndarray) -> int | np.ndarray:
+    """The ``parts/`` image value of a part: ``instance_id * 32 + part index + 1`` (0 = none)."""
+    return instance_id * 32 + part_index + 1
+
+
+def geom_luts(model, spec: SceneSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-geom tables ``[ngeom + 1]`` (index = geom + 1, 0 = nothing): instance id, class id,
+    part code (:func:`part_code`) and affordance bits."""
+    n = model.ngeom + 1
+    inst = np.zeros(n, np.uint8)
+    cls = np.zeros(n, np.uint8)
+    part = np.zeros(n, np.uint16)
+    aff = np.zeros(n, np.uint16)
+    by_id = {o.instance_id: o for o in spec.objects}
+    for g in range(model.ngeom):
+        name = model.geom(g).name
+        if not name.startswith("obj"):
+            continue
+        head, pname, _ = name.split("/")
+        o = by_id[int(head[3:])]
+        pi = [p["name"] for p in o.parts].index(pname)
+        inst[g + 1] = o.instance_id
+        cls[g + 1] = o.class_id
+        part[g + 1] = part_code(o.instance_id, pi)
+        bits = 0
+        for a in o.parts[pi]["affordances"]:
+            bits |= 1 << (affordance_id(a) - 1)
+        aff[g + 1] = bits
+    return inst, cls, part, aff

@@ -66,51 +66,19 @@ from typing import Sequence
 
 import numpy as np
 
-from jaxtog.affordances import AFFORDANCES, affordance_id
-from sim.label_images import check_grasps, fit_to_mask, grasp_corners_text, project_grasps, subsample, written_grasps
+from jaxtog.affordances import AFFORDANCES
+from sim.dataset_config import DatasetConfig, instance_seed
+from sim.label_images import (check_grasps, fit_to_mask, geom_luts, grasp_corners_text, part_code, project_grasps,
+                              subsample, written_grasps)
 from sim.labels import GripperParams, Grasps3D, object_grasps
 from sim.objects import CATEGORIES, class_id, get_category
-from sim.scene import SceneConfig, SceneSpec, build_scene
+from sim.reference_db import write_reference_database
+from sim.scene import SceneSpec, build_scene
 from sim.scene_encoding import compact_json, depth_png_mm, png_bytes, round6, view_json
 
 # Files and labels of this version; bump it when either changes: the default dataset
 # cache is keyed on it, and an interrupted run only resumes into its own version.
 VERSION = "2"
-
-
-@dataclasses.dataclass(frozen=True)
-class DatasetConfig:
-    scenes: int = 100
-    seed: int = 0
-    views: tuple[str, ...] = ("top", "oblique")
-    max_objects: int = 8
-    width: int = 640
-    height: int = 480
-    instances: int = 16                 # seeded instances per category
-    held_out_fraction: float = 0.3      # categories held out for the object-wise split
-    objectwise_test_scenes: float = 0.25  # share of scenes drawn from held-out categories
-    validation_fraction: float = 0.2
-    max_grasps_per_object: int = 30
-
-    def __post_init__(self):
-        bad = [v for v in self.views if v not in ("top", "oblique")]
-        checks = [(self.scenes >= 1, f"scenes must be >= 1, got {self.scenes}"),
-                  (1 <= self.max_objects <= 255, f"max_objects must be in 1..255, got {self.max_objects}"),
-                  (self.width >= 64 and self.height >= 48, f"image {self.width}x{self.height} is too small"),
-                  (bool(self.views) and not bad, f"views must be top and/or oblique, got {list(self.views)}"),
-                  (self.instances >= 1, f"instances must be >= 1, got {self.instances}")]
-        for ok, msg in checks:
-            if not ok:
-                raise ValueError(f"DatasetConfig: {msg}")
-
-    def scene_config(self) -> SceneConfig:
-        return SceneConfig(width=self.width, height=self.height, max_objects=self.max_objects,
-                           views=tuple(self.views))
-
-    def to_json(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["views"] = list(self.views)
-        return d
 
 
 def split_categories(cfg: DatasetConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -123,10 +91,6 @@ def _split_categories(held_out_fraction: float) -> tuple[tuple[str, ...], tuple[
     from jaxtog.data.ocid import object_wise_split
     train, test = object_wise_split(range(1, len(CATEGORIES) + 1), held_out_fraction, ignore=())
     return tuple(CATEGORIES[c - 1] for c in train), tuple(CATEGORIES[c - 1] for c in test)
-
-
-def instance_seed(cfg: DatasetConfig, category: str, k: int) -> int:
-    return int(np.random.SeedSequence([cfg.seed, class_id(category), k, 9137]).generate_state(1)[0] >> 1)
 
 
 def scene_plan(cfg: DatasetConfig, index: int) -> dict:
@@ -142,37 +106,6 @@ def sequence_name(index: int) -> str:
 
 
 # --------------------------------------------------------------------------- one scene
-def part_code(instance_id: int | np.ndarray, part_index: int | np.ndarray) -> int | np.ndarray:
-    """The ``parts/`` image value of a part: ``instance_id * 32 + part index + 1`` (0 = none)."""
-    return instance_id * 32 + part_index + 1
-
-
-def geom_luts(model, spec: SceneSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-geom tables ``[ngeom + 1]`` (index = geom + 1, 0 = nothing): instance id, class id,
-    part code (:func:`part_code`) and affordance bits."""
-    n = model.ngeom + 1
-    inst = np.zeros(n, np.uint8)
-    cls = np.zeros(n, np.uint8)
-    part = np.zeros(n, np.uint16)
-    aff = np.zeros(n, np.uint16)
-    by_id = {o.instance_id: o for o in spec.objects}
-    for g in range(model.ngeom):
-        name = model.geom(g).name
-        if not name.startswith("obj"):
-            continue
-        head, pname, _ = name.split("/")
-        o = by_id[int(head[3:])]
-        pi = [p["name"] for p in o.parts].index(pname)
-        inst[g + 1] = o.instance_id
-        cls[g + 1] = o.class_id
-        part[g + 1] = part_code(o.instance_id, pi)
-        bits = 0
-        for a in o.parts[pi]["affordances"]:
-            bits |= 1 << (affordance_id(a) - 1)
-        aff[g + 1] = bits
-    return inst, cls, part, aff
-
-
 class _StageClock:
     """Wall and CPU (this thread's) seconds per stage, summed over calls."""
 
@@ -505,7 +438,6 @@ def generate(out: str | Path, cfg: DatasetConfig, workers: int = 1, progress: bo
         bar.close()
     elapsed = time.perf_counter() - t0
     if reference and not (out / "reference" / "database.json").is_file():
-        from sim.reference_db import write_reference_database   # it imports this module
         _init_worker(cfg.width, cfg.height)
         write_reference_database(out, cfg, _RENDERER)
     write_splits(out, cfg)
@@ -561,7 +493,7 @@ def write_splits(out: Path, cfg: DatasetConfig) -> None:
 # --------------------------------------------------------------------------- CLI
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m sim.make_dataset", description=__doc__.split("\n")[0])
-    ap.add_argument("--out", help="dataset folder (created; continued if present); not needed with --benchmark")
+    ap.add_argument("--out", help="dataset folder (created; continued if present)")
     ap.add_argument("--scenes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
@@ -572,8 +504,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--instances", type=int, default=16, help="seeded instances per category")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--sheet", default=None, help="after writing, draw a contact sheet PNG here")
-    ap.add_argument("--benchmark", action="store_true",
-                    help="time --scenes scenes with 1 worker and with --workers workers (into a temp dir)")
+    ap.add_argument("--benchmark", action="store_true", help=argparse.SUPPRESS)   # moved: see main
     return ap.parse_args(argv)
 
 
@@ -586,10 +517,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:
         print(f"python -m sim.make_dataset: {e}", file=sys.stderr)
         return 2
-    if a.benchmark:
-        from sim.bench import benchmark
-        benchmark(cfg, a.workers)
-        return 0
+    if a.benchmark:     # the benchmark has one entry point; say which, do not run it from here
+        print(f"python -m sim.make_dataset: --benchmark moved; run: python -m sim.bench --scenes {a.scenes} "
+              f"--workers {a.workers} --views {a.views} --max-objects {a.max_objects} --width {a.width} "
+              f"--height {a.height}", file=sys.stderr)
+        return 2
     if not a.out:
         print("python -m sim.make_dataset: --out DIR is required", file=sys.stderr)
         return 2

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from jaxtog.affordances import affordance_id
-from sim.make_dataset import DatasetConfig, geom_luts, instance_seed
+from sim.dataset_config import DatasetConfig, instance_seed
+from sim.label_images import geom_luts
 from sim.objects import CATEGORIES, get_category, make_object
 from sim.scene import SceneSpec
 

@@ -151,8 +151,6 @@ def test_the_walker_sees_deferred_and_relative_imports(tmp_path):
 KNOWN_CYCLES = {
     ("jaxtog.models.classical_features", "jaxtog.models.extractors"):
         "classical_features.py: import register, resize_masks from jaxtog.models.extractor_base",
-    ("sim.bench", "sim.make_dataset", "sim.reference_db"):
-        "sim.make_dataset defers imports of sim.reference_db and sim.bench, which import it",
 }
 
 

@@ -211,3 +211,10 @@ def test_worker_processes_write_the_same_scenes(dataset, tmp_path):
     for i in range(2):
         seq = f"scenes/{i:06d}"
         assert _files(tmp_path / "mp" / seq) == _files(dataset / seq)
+
+
+def test_benchmark_flag_points_to_sim_bench(capsys):
+    """``python -m sim.bench`` is the benchmark's one entry point: make_dataset only names it."""
+    assert md.main(["--benchmark", "--scenes", "7", "--workers", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "python -m sim.bench --scenes 7 --workers 3" in err
