@@ -39,6 +39,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from eval.sim_sources import GRASP_SOURCES, GroundTruthSource
+from jaxtog.configs import ConfigError, override_dataclass
+from jaxtog.data.io import DatasetError
 from sim import trial_data as td
 from sim import trials as tr
 from sim.trial_bench import group_config
@@ -204,28 +206,10 @@ def picture_strip(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, rows, pa
 
 
 def apply_overrides(cfg: tr.TrialConfig, items: Sequence[str]) -> tr.TrialConfig:
-    """``["physics.iterations=4", "gripper.grip_force=20", "lift=0.25"]`` -> a new config;
-    errors name the unknown field or the bad value."""
-    import ast
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE")
-        try:
-            value = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            value = raw
-        head, _, name = key.rpartition(".")
-        if head not in ("", "physics", "gripper"):
-            raise SystemExit(f"--set {item!r}: use a trial field, physics.FIELD or gripper.FIELD")
-        sub = cfg if not head else getattr(cfg, head)
-        if name not in {f.name for f in dataclasses.fields(sub)}:
-            raise SystemExit(f"--set {item!r}: {type(sub).__name__} has no field {name!r}")
-        if isinstance(getattr(sub, name), tuple) and isinstance(value, list):
-            value = tuple(value)
-        sub = dataclasses.replace(sub, **{name: value})
-        cfg = sub if not head else dataclasses.replace(cfg, **{head: sub})
-    return cfg
+    """``["physics.iterations=4", "gripper.grip_force=20", "lift=0.25"]`` -> a new config
+    (:func:`jaxtog.configs.override_dataclass`); a :class:`jaxtog.configs.ConfigError`
+    names the unknown field or the value of the wrong kind."""
+    return override_dataclass(cfg, items, sections=("physics", "gripper"))
 
 
 def enable_compile_cache(path: str | None) -> str:
@@ -301,13 +285,18 @@ def default_layout_groups(backend: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    run(argv)
+    try:
+        run(argv)
+    except (ConfigError, DatasetError) as e:     # a bad --set or a broken dataset file: one line
+        print(f"python -m eval.sim_trials: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
 def run(argv: Sequence[str] | None = None) -> dict:
     """The command's work; returns its result (the JSON written to ``--out``)."""
     args = parse_args(argv)
+    cfg = apply_overrides(tr.default_config(), args.set)        # a bad --set fails before any work
     enable_compile_cache(args.compile_cache)
     if args.benchmark:
         return benchmark(args)
@@ -323,7 +312,6 @@ def run(argv: Sequence[str] | None = None) -> dict:
     t0 = time.perf_counter()
     requests = source.requests(images, args.trials, rng)
     t_req = time.perf_counter() - t0
-    cfg = apply_overrides(tr.default_config(), args.set)
     builder = td.TrialBuilder(cfg, td.BuildOptions(clutter=args.clutter))
     t0 = time.perf_counter()
     groups = builder.build_groups(requests, args.layout_groups)
@@ -384,15 +372,6 @@ def benchmark(args: argparse.Namespace) -> dict:
     trials at the first size, beside it; ``--profile-step`` splits one step into stages."""
     import jax
     from sim import trial_bench as tb
-    rng = np.random.default_rng(args.seed)
-    root = Path(args.data) if args.data else default_data_root(args.scenes)
-    images = td.discover_images(root, None if args.split == "all" else args.split)
-    pool = GroundTruthSource(args).requests(images, 0, rng)
-    if not pool:
-        raise SystemExit(f"{root}: no ground-truth grasps to benchmark with")
-    sizes = _batch_sizes(args.batch_sweep or args.batch)
-    # one draw: every batch size takes the first trials of it, so a smaller batch is a subset
-    order = rng.choice(len(pool), max(sizes), replace=len(pool) < max(sizes))
     configs = {"new": apply_overrides(tr.default_config(), args.set)}
     sets = {"new": list(args.set)}
     if args.baseline_set:
@@ -401,6 +380,15 @@ def benchmark(args: argparse.Namespace) -> dict:
     for k, text in enumerate(args.compare, start=1):
         sets[f"compare{k}"] = [x for x in text.split(",") if x.strip()]
         configs[f"compare{k}"] = apply_overrides(tr.default_config(), sets[f"compare{k}"])
+    sizes = _batch_sizes(args.batch_sweep or args.batch)
+    rng = np.random.default_rng(args.seed)
+    root = Path(args.data) if args.data else default_data_root(args.scenes)
+    images = td.discover_images(root, None if args.split == "all" else args.split)
+    pool = GroundTruthSource(args).requests(images, 0, rng)
+    if not pool:
+        raise SystemExit(f"{root}: no ground-truth grasps to benchmark with")
+    # one draw: every batch size takes the first trials of it, so a smaller batch is a subset
+    order = rng.choice(len(pool), max(sizes), replace=len(pool) < max(sizes))
     on_cpu = jax.default_backend() == "cpu"
     cache_dir = tr.use_compile_cache(args.compile_cache)
     cached_before = _count_files(cache_dir)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -286,3 +287,27 @@ def test_benchmark_runs_both_configurations_on_the_same_trials(dataset, tmp_path
     text = capsys.readouterr().out
     assert "| ratio MJX / CPU MuJoCo |" in text and "| new | baseline | compare1 | target |" in text
     assert (tmp_path / "sim_benchmark.json").is_file()
+
+
+def test_trial_overrides_go_through_the_shared_parser_and_fail_in_one_line(tmp_path, capsys):
+    from eval import sim_trials as st
+    from jaxtog.configs import ConfigError
+    from sim import trials as tr
+    base = tr.default_config()
+    cfg = st.apply_overrides(base, ["physics.iterations=4", "gripper.grip_force=20", "lift=0.25",
+                                    "gripper.palm_half=[0.01, 0.07, 0.01]"])
+    assert (cfg.physics.iterations, cfg.gripper.grip_force, cfg.lift) == (4, 20.0, 0.25)
+    assert cfg.gripper.palm_half == (0.01, 0.07, 0.01) and cfg.physics.solver == base.physics.solver
+    for item, said in (("physics.nope=1", "no field 'nope'"), ("physics.iterations=abc", "must be an integer"),
+                       ("layout.boxes=3", "physics.FIELD=VALUE or gripper.FIELD=VALUE"),
+                       ("lift", "section.key=value")):
+        with pytest.raises(ConfigError, match=re.escape(said)):
+            st.apply_overrides(base, [item])
+    # the command: one line naming the key, exit 2, before any data is looked for
+    assert st.main(["--set", "physics.nope=1", "--data", str(tmp_path / "absent"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "physics.nope" in err[0] and err[0].startswith("python -m eval.sim_trials: ")
+    # a missing dataset is one line naming the file, too
+    assert st.main(["--data", str(tmp_path / "absent"), "--out", str(tmp_path), "--backend", "cpu"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "absent" in err[0] and "validation_0.txt" in err[0]
