@@ -1,7 +1,8 @@
-"""Simulated grasp trials in MJX: label quality (ground truth) or the Table III layout (GSMR-CNN).
+"""Simulated grasp trials in MJX: label quality (ground truth), Table III (GSMR-CNN) or Table VI (OS-TOG).
 
     python -m eval.sim_trials --grasps gt   [--data DIR] --trials 2000
     python -m eval.sim_trials --grasps gsmr --workdir runs/gsmr [--data DIR] --trials 500
+    python -m eval.sim_trials --grasps ostog --workdir RUN [--data DIR] --trials 500
     python -m eval.sim_trials --benchmark --batch 8192          # GPU vs all-core CPU MuJoCo
     python -m eval.sim_trials --backend cpu --grasps gt --trials 0   # no JAX device: CPU MuJoCo only
 
@@ -16,6 +17,13 @@ grasp source of :mod:`eval.sim_sources` (:data:`~eval.sim_sources.GRASP_SOURCES`
   the top GSMR-CNN detection is matched to the ground-truth boxes (IoU >= 0.5); its grasp
   is executed when it hit the target. Prints per category: detected, grasp success over
   detected, false positives (top detection on something else).
+* ``ostog`` (:mod:`eval.sim_source_ostog`): per (image, database object in view, task)
+  the OS-TOG pipeline picks a segment and a grasp; its grasp is executed when it matched.
+  Prints Table VI: detected, matched, grasp in the task region, grasp success, task part
+  touched. ``--workdir RUN``: RUN holds the three trained sub-models as ``RUN/segmenter``,
+  ``RUN/matcher`` and ``RUN/grasp_detector`` (each a workdir with ``config.json``), or an
+  ``RUN/ostog.json`` naming them (paths relative to RUN) with the pipeline settings; the
+  database is the dataset's ``reference/database.json``.
 
 Then trials run batched in MJX (all local devices), a sample is re-run in CPU MuJoCo
 (``--cross-check``, all cores), a JSON goes to ``--out`` with every trial, and a picture
@@ -227,14 +235,19 @@ def describe_trial(cfg: tr.TrialConfig) -> str:
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m eval.sim_trials", description=__doc__.split("\n")[0])
-    ap.add_argument("--grasps", default="gt", choices=sorted(GRASP_SOURCES))
+    ap.add_argument("--grasps", default="gt", choices=sorted(GRASP_SOURCES),
+                    help="gt: the ground-truth labels; gsmr: GSMR-CNN (--workdir a train.gsmr run); "
+                         "ostog: the OS-TOG pipeline (--workdir RUN with segmenter/, matcher/, grasp_detector/)")
     ap.add_argument("--data", default=None, help="sim.make_dataset folder (default: the synthetic default)")
     ap.add_argument("--scenes", type=int, default=100, help="size of the dataset built when none exists")
     ap.add_argument("--split", default="validation_0", help="data_split/<name>.txt; 'all' = every image")
-    ap.add_argument("--workdir", default=None, help="train.gsmr run folder (--grasps gsmr)")
+    ap.add_argument("--workdir", default=None,
+                    help="--grasps gsmr: a train.gsmr run folder; --grasps ostog: RUN holding segmenter/, "
+                         "matcher/, grasp_detector/ or an ostog.json naming them")
     ap.add_argument("--trials", type=int, default=1000, help="trials to run (0 = all requests)")
     ap.add_argument("--score-threshold", type=float, default=None,
-                    help="--grasps gsmr: detection score threshold (default: the model config's)")
+                    help="--grasps gsmr: detection score threshold (default: the model config's); "
+                         "--grasps ostog: the segment threshold (default: ostog.json's, else 0.9)")
     ap.add_argument("--gt-pose", default="image", choices=("image", "world"))
     ap.add_argument("--clutter", type=int, default=0, help="other scene objects in each trial's world")
     ap.add_argument("--backend", default="auto", choices=("auto", "mjx", "cpu"),
