@@ -23,7 +23,11 @@ valerija-h/grasping_siamese_mask_rcnn):
 * each query is its own COCO image; detections carry the query's category, so COCO's
   per-category averages are GSMR-CNN's;
 * detection confidence 0.9 image-wise, 0.7 object-wise (the public code's), up to
-  ``max_detections``; ``--score-threshold`` overrides;
+  ``max_detections``; ``--score-threshold`` overrides. The model runs once at
+  ``min(0.05, threshold)`` and the tables are computed twice from the same detections,
+  dropping those below each cut: at the protocol's threshold (the JSON's ``bbox`` /
+  ``segm``, as before; an under-confident model loses AP there) and at 0.05, as COCO AP
+  is usually reported (the JSON's ``coco_threshold``). Both are printed, each labelled;
 * grasp accuracy with :func:`jaxtog.metrics.coco.coco_evaluate`: a true positive's grasp
   succeeds when it is within 30 degrees and has rotated IoU > 0.25 with a ground-truth
   grasp of its matched instance, on the real rectangles.
@@ -31,6 +35,10 @@ valerija-h/grasping_siamese_mask_rcnn):
 Queries stream through :meth:`jaxtog.predict.GSMRPredictor.dispatch` in fixed-size
 batches (the device works on batch k while the host reads images and encodes batch
 k - 1); masks travel bit-packed and are kept as RLE, so memory stays small.
+
+``--detection-only`` (no ``--split``): box and mask AP only, for datasets without grasp
+labels such as the real-object composites of :mod:`sim.composite`
+(:mod:`eval.gsmr_composite` has the protocol).
 
 A missing or broken workdir file, dataset folder or split file is one line naming it
 (``error: ...``) and exit status 2.
@@ -61,6 +69,11 @@ from jaxtog.data.targets import cut_target
 from jaxtog.metrics.coco import GA_NAMES, coco_evaluate
 
 PROTOCOL_SCORE_THRESHOLD = {"image": 0.9, "object": 0.7}
+COCO_SCORE_THRESHOLD = 0.05            # the floor COCO AP is usually reported at
+THRESHOLD_NOTE = ("bbox/segm are at the protocol's score threshold (GSMR-CNN's public code: 0.9 "
+                  "image-wise, 0.7 object-wise); coco_threshold holds the same metrics at score 0.05, "
+                  "as COCO AP is usually reported. One prediction at predicted_at; each table drops "
+                  "the detections below its threshold.")
 SKIP_MISSING_GRASPS = "category has an instance without grasps (GSMR-CNN skips it)"
 SKIP_NO_CATEGORY = "image has no evaluated category"
 GRASP_NOTE = ("Grasp accuracy is checked on the real rotated rectangles (angle < 30 deg, "
@@ -87,6 +100,16 @@ class CompactEntry(Mapping):
         self._fields = dict(fields)
         self._rles = encode_masks(np.asarray(masks, bool))
         self.height, self.width = int(masks.shape[1]), int(masks.shape[2])
+
+    def select(self, rows: np.ndarray) -> "CompactEntry":
+        """The entry restricted to ``rows`` (indices or a bool mask over its N rows);
+        the masks stay encoded."""
+        idx = np.flatnonzero(rows) if np.asarray(rows).dtype == bool else np.asarray(rows, np.int64)
+        out = object.__new__(CompactEntry)
+        out._fields = {k: np.asarray(v)[idx] for k, v in self._fields.items()}
+        out._rles = [self._rles[i] for i in idx]
+        out.height, out.width = self.height, self.width
+        return out
 
     def _masks(self) -> np.ndarray:
         if not self._rles:
@@ -131,8 +154,11 @@ class Query:
 
 
 def make_queries(sample: Sample, index: int, categories: Iterable[int], target_size: int,
-                 background: str, skips: SkipCounter) -> list[Query]:
-    """The queries of one test image (one per evaluated category present in it)."""
+                 background: str, skips: SkipCounter, require_grasps: bool = True) -> list[Query]:
+    """The queries of one test image (one per evaluated category present in it).
+
+    ``require_grasps``: skip (and count) a category with an instance that has no grasp,
+    as GSMR-CNN does; off for detection-only datasets (no grasp labels at all)."""
     where = str(sample.meta.get("path", f"sample {index}"))
     if sample.masks is None:
         raise ValueError(f"{where}: evaluation needs instance masks")
@@ -144,7 +170,7 @@ def make_queries(sample: Sample, index: int, categories: Iterable[int], target_s
     out = []
     for c in present:
         idx = np.flatnonzero(sample.category_ids == c)
-        if not all(sample.grasp_valid[i].any() for i in idx):
+        if require_grasps and not all(sample.grasp_valid[i].any() for i in idx):
             skips.skip(SKIP_MISSING_GRASPS, f"{where} category {c}")
             continue
         areas = sample.masks[idx].reshape(len(idx), -1).sum(1)
@@ -202,8 +228,9 @@ def _detection_entry(out: Mapping[str, np.ndarray], j: int, category: int, width
 
 def run_evaluation(predictor: Any, reader: Any, indices: Sequence[int], categories: Sequence[int],
                    batch_size: int = 16, workers: int = 4, num_examples: int = 6,
-                   background: str = "mean", progress: bool = True) -> EvalRun:
-    """Predict every query of ``reader[indices]``; ground truth and detections in order.
+                   background: str = "mean", progress: bool = True, require_grasps: bool = True) -> EvalRun:
+    """Predict every query of ``reader[indices]``; ground truth and detections in order
+    (``require_grasps`` as in :func:`make_queries`).
 
     Batches have a fixed size (the last one is padded with copies and the copies
     dropped) and one scene size each, so the model compiles once per size."""
@@ -247,7 +274,8 @@ def run_evaluation(predictor: Any, reader: Any, indices: Sequence[int], categori
                    mininterval=0.5 if sys.stderr.isatty() else 30.0)
     try:
         for index, sample in read_ahead(reader, indices, workers):
-            for q in make_queries(sample, index, categories, predictor.target_size, background, skips):
+            for q in make_queries(sample, index, categories, predictor.target_size, background, skips,
+                                  require_grasps):
                 bucket = pending.setdefault(q.scene.shape[:2], [])
                 bucket.append(q)
                 if len(bucket) == batch_size:
@@ -266,23 +294,50 @@ def run_evaluation(predictor: Any, reader: Any, indices: Sequence[int], categori
     return EvalRun(gts, dets, examples, skips, len(indices), steady, clock.get("first", 0.0))
 
 
+def above_threshold(detections: Sequence[CompactEntry], threshold: float) -> list[CompactEntry]:
+    """Each entry without its detections scoring below ``threshold``. Equal to having
+    predicted at ``threshold``: detections are thresholded, then greedy NMS, then the top
+    ``max_detections`` by score, and dropping low scores changes none of the higher ones."""
+    return [d.select(np.asarray(d["scores"]) >= threshold) for d in detections]
+
+
+def check_thresholds(predicted_at: float, thresholds: Iterable[float]) -> None:
+    """A threshold below the predictor's own cut cannot be had by filtering."""
+    low = [t for t in thresholds if t < predicted_at]
+    if low:
+        raise ConfigError(f"cannot report score threshold(s) {low}: the predictor keeps only detections "
+                          f"scoring >= {predicted_at}; build it with score_threshold <= {min(low)}")
+
+
 # ----------------------------------------------------------------------- tables
 def _pct(v: float) -> str:
     return "    -" if v is None or v < 0 else f"{100 * v:5.1f}"
 
 
-def format_tables(results: Mapping[str, Mapping[str, float]]) -> str:
-    """Tables I and II (percent; '-' where undefined) from ``coco_evaluate``'s result."""
+def threshold_label(threshold: float, protocol: bool, split: str | None = None) -> str:
+    """What a table's score threshold is, in words (``protocol``: the protocol's cut,
+    GSMR-CNN's own for ``split`` unless ``--score-threshold`` changed it)."""
+    if not protocol:
+        return f"score >= {threshold:g} (as COCO AP is usually reported)"
+    if split and threshold == PROTOCOL_SCORE_THRESHOLD.get(split):
+        return f"score >= {threshold:g} (GSMR-CNN's {split}-wise threshold)"
+    return f"score >= {threshold:g} (the protocol threshold set by --score-threshold)"
+
+
+def format_tables(results: Mapping[str, Mapping[str, float]], label: str | None = None) -> str:
+    """Tables I and II (percent; '-' where undefined) from ``coco_evaluate``'s result;
+    ``label`` (the score threshold, in words) goes into the titles."""
     rows = [("box", "bbox"), ("mask", "segm")]
-    lines = ["Table I: COCO average precision / recall (%)",
+    at = f", {label}" if label else ""
+    lines = [f"Table I: COCO average precision / recall (%){at}",
              "       " + " ".join(f"{n:>5}" for n in TABLE1)]
-    lines += [f"{label:<6} " + " ".join(_pct(results[key].get(n, -1)) for n in TABLE1)
-              for label, key in rows if key in results]
-    lines += ["", "Table II: grasp accuracy over COCO true positives (%)",
+    lines += [f"{row:<6} " + " ".join(_pct(results[key].get(n, -1)) for n in TABLE1)
+              for row, key in rows if key in results]
+    lines += ["", f"Table II: grasp accuracy over COCO true positives (%){at}",
               "       " + " ".join(f"{n:>5}" for n in TABLE2) + "  TP@0.5"]
-    lines += [f"{label:<6} " + " ".join(_pct(results[key].get(n, -1)) for n in TABLE2)
+    lines += [f"{row:<6} " + " ".join(_pct(results[key].get(n, -1)) for n in TABLE2)
               + f"  {int(results[key].get('num_tp50', 0)):6d}"
-              for label, key in rows if key in results]
+              for row, key in rows if key in results]
     return "\n".join(lines)
 
 
@@ -290,7 +345,8 @@ def header_text(info: Mapping[str, Any]) -> str:
     return "\n".join([
         f"GSMR-CNN evaluation, {info['split']}-wise split: {info['num_queries']} queries from "
         f"{info['num_images']} test images, {len(info['categories'])} categories "
-        f"(score threshold {info['score_threshold']}, max {info['max_detections']} detections)",
+        f"(score thresholds {info['score_threshold']:g} and {COCO_SCORE_THRESHOLD:g}, predicted at "
+        f"{info['thresholds']['predicted_at']:g}; max {info['max_detections']} detections)",
         f"model: {info['workdir']} step {info['step']}; data: {info['data']} ({info['data_split']})",
         GRASP_NOTE])
 
@@ -342,66 +398,140 @@ def resolve_data_root(arg: str | None, cfg: Mapping[str, Any]) -> Path:
 
 
 # ----------------------------------------------------------------------- entry point
-def evaluate(predictor: Any, reader: Any, split: str, *, max_images: int | None = None,
-             batch_size: int = 16, workers: int = 4, num_examples: int = 6,
-             background: str = "mean", progress: bool = True) -> tuple[dict[str, Any], EvalRun]:
-    """Run the protocol; returns ``(summary dict, EvalRun)`` (the dict is the JSON's core)."""
-    categories = evaluation_categories(reader.class_names, split, getattr(reader, "root", None))
+def predict_queries(predictor: Any, reader: Any, categories: Sequence[int], *, max_images: int | None = None,
+                    batch_size: int = 16, workers: int = 4, num_examples: int = 6, background: str = "mean",
+                    progress: bool = True, require_grasps: bool = True) -> EvalRun:
+    """:func:`run_evaluation` over the first ``max_images`` images (default all); no
+    image or no query at all is a :class:`DatasetError`."""
     indices = list(range(len(reader)))[:max_images] if max_images else list(range(len(reader)))
     if not indices:
         raise DatasetError(f"{getattr(reader, 'split_file', 'the test split')}: no images to evaluate")
     run = run_evaluation(predictor, reader, indices, categories, batch_size, workers, num_examples,
-                         background, progress)
+                         background, progress, require_grasps)
     if not run.ground_truth:
         raise DatasetError(f"no evaluation query: {run.skips.report()}")
-    results = coco_evaluate(run.ground_truth, run.detections)
+    return run
+
+
+def timing(run: EvalRun, batch_size: int) -> dict[str, Any]:
     n_q = len(run.ground_truth)
+    return {"first_batch_s": run.first_batch_seconds, "predict_s": run.predict_seconds,
+            # steady state: reading, model and encoding together
+            "queries_per_s_after_first_batch":
+                (n_q - min(batch_size, n_q)) / run.predict_seconds if run.predict_seconds > 0 else None,
+            "batch_size": batch_size}
+
+
+def evaluate(predictor: Any, reader: Any, split: str, *, score_threshold: float | None = None,
+             max_images: int | None = None, batch_size: int = 16, workers: int = 4, num_examples: int = 6,
+             background: str = "mean", progress: bool = True) -> tuple[dict[str, Any], EvalRun]:
+    """Run the protocol; returns ``(summary dict, EvalRun)`` (the dict is the JSON's core).
+
+    ``score_threshold``: the protocol's cut (default: the predictor's own). The tables
+    are computed at it (``bbox``, ``segm``) and, when the predictor cuts at <= 0.05, at
+    0.05 too (``coco_threshold``; else that entry is None)."""
+    predicted_at = float(predictor.config.detection_score_threshold)
+    protocol = predicted_at if score_threshold is None else float(score_threshold)
+    check_thresholds(predicted_at, [protocol])
+    categories = evaluation_categories(reader.class_names, split, getattr(reader, "root", None))
+    run = predict_queries(predictor, reader, categories, max_images=max_images, batch_size=batch_size,
+                          workers=workers, num_examples=num_examples, background=background, progress=progress)
+    results = coco_evaluate(run.ground_truth, above_threshold(run.detections, protocol))
+    coco = None
+    if predicted_at <= COCO_SCORE_THRESHOLD:
+        at_coco = coco_evaluate(run.ground_truth, above_threshold(run.detections, COCO_SCORE_THRESHOLD))
+        coco = {"score_threshold": COCO_SCORE_THRESHOLD, "bbox": at_coco["bbox"], "segm": at_coco["segm"]}
     summary = {
         "split": split, "categories": list(categories),
         "category_names": {int(c): reader.class_names[c] for c in categories},
-        "num_images": run.num_images, "num_queries": n_q,
-        "score_threshold": float(predictor.config.detection_score_threshold),
+        "num_images": run.num_images, "num_queries": len(run.ground_truth),
+        "score_threshold": protocol,
+        "thresholds": {"protocol": protocol, "coco": COCO_SCORE_THRESHOLD, "predicted_at": predicted_at,
+                       "note": THRESHOLD_NOTE},
         "max_detections": int(predictor.config.max_detections),
         "skipped": dict(run.skips.counts),
-        "bbox": results["bbox"], "segm": results["segm"],
+        "bbox": results["bbox"], "segm": results["segm"], "coco_threshold": coco,
         "grasp_metric": GRASP_NOTE,
-        "timing": {"first_batch_s": run.first_batch_seconds, "predict_s": run.predict_seconds,
-                   # steady state: reading, model and encoding together
-                   "queries_per_s_after_first_batch":
-                       (n_q - min(batch_size, n_q)) / run.predict_seconds if run.predict_seconds > 0 else None,
-                   "batch_size": batch_size},
+        "timing": timing(run, batch_size),
     }
     return summary, run
+
+
+def print_tables(summary: Mapping[str, Any]) -> None:
+    """Tables I and II at both thresholds, the protocol's first, each labelled."""
+    print(format_tables(summary, threshold_label(summary["score_threshold"], True, summary["split"])))
+    print()
+    coco = summary.get("coco_threshold")
+    if coco:
+        print(format_tables(coco, threshold_label(coco["score_threshold"], False)))
+    else:
+        print(f"(no tables at score {COCO_SCORE_THRESHOLD:g}: the predictor cut at "
+              f"{summary['thresholds']['predicted_at']:g})")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m eval.gsmr", description=__doc__.split("\n\n")[0])
     ap.add_argument("--workdir", required=True, help="training workdir (config.json + checkpoints/)")
-    ap.add_argument("--split", required=True, choices=("image", "object"))
+    ap.add_argument("--split", choices=("image", "object"), help="required unless --detection-only")
+    ap.add_argument("--detection-only", action="store_true",
+                    help="box and mask AP only, every category, no grasp labels needed (the real-object "
+                         "composites of sim.composite); writes gsmr_composite.json")
     ap.add_argument("--data", help="OCID-layout dataset root (default: the workdir config's, "
                                    "else the synthetic default dataset)")
-    ap.add_argument("--test-split", help="data_split file name (default validation_0)")
+    ap.add_argument("--test-split", help="data_split file name (default validation_0; test_0 with "
+                                         "--detection-only)")
     ap.add_argument("--max-images", type=int, help="evaluate only the first N test images")
     ap.add_argument("--out", help="output folder (default WORKDIR/eval)")
     ap.add_argument("--step", type=int, help="checkpoint step (default latest)")
     ap.add_argument("--score-threshold", type=float,
-                    help="detection confidence (default GSMR-CNN's: 0.9 image-wise, 0.7 object-wise)")
+                    help="the protocol's detection confidence (default GSMR-CNN's: 0.9 image-wise and "
+                         "with --detection-only, 0.7 object-wise); 0.05 is always reported too")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1), help="image-reading threads")
     ap.add_argument("--examples", type=int, default=6, help="test scenes drawn in the PNG")
     ap.add_argument("--no-progress", action="store_true")
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if args.split is None and not args.detection_only:
+        ap.error("--split (image or object) is required unless --detection-only")
+    return args
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Evaluate ``args.workdir``; writes the JSON and PNG, prints the tables, returns the summary."""
-    from jaxtog.predict import GSMRPredictor
+def check_flags(args: argparse.Namespace) -> None:
     for flag, value, low in (("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
                              ("--examples", args.examples, 0), ("--max-images", args.max_images, 1)):
         if value is not None and value < low:
             raise ConfigError(f"{flag} must be >= {low}, got {value}")
+
+
+def load_predictor(args: argparse.Namespace, cfg: Mapping[str, Any], threshold: float) -> tuple[Any, str]:
+    """``(predictor cutting at min(0.05, threshold), target background)`` of the workdir."""
+    from jaxtog.predict import GSMRPredictor
+    background = _section(cfg, "data").get("target_background", "mean")
+    predictor = GSMRPredictor.from_workdir(args.workdir, step=args.step,
+                                           score_threshold=min(COCO_SCORE_THRESHOLD, threshold),
+                                           target_background=background)
+    return predictor, background
+
+
+def write_outputs(args: argparse.Namespace, stem: str, summary: Mapping[str, Any],
+                  examples: Sequence[tuple[Query, Mapping]]) -> tuple[Path, Path | None]:
+    """``OUT/<stem>.json`` and ``OUT/<stem>_predictions.png`` (OUT: ``--out`` or WORKDIR/eval)."""
+    out = Path(args.out) if args.out else Path(args.workdir) / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    json_path = out / f"{stem}.json"
+    json_path.write_text(json.dumps(summary, indent=2, sort_keys=True))
+    return json_path, save_examples(out / f"{stem}_predictions.png", examples)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Evaluate ``args.workdir``; writes the JSON and PNG, prints the tables, returns the summary."""
+    from eval import gsmr_composite
+    check_flags(args)
     cfg = workdirs.read_config(args.workdir)
     root = resolve_data_root(args.data, cfg)
+    gsmr_composite.refuse_trained_on_test_set(root, cfg, args.workdir)
+    if args.detection_only:
+        return gsmr_composite.run(args, cfg, root)
     split_name = resolve_split_file(root, args.test_split, "validation", args.split)
     reader = OCIDGrasp(root, split_name, load_depth=False)
     trained = _section(cfg, "dataset").get("split")
@@ -409,24 +539,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         print(f"warning: {args.workdir} was trained {trained}-wise, evaluated here {args.split}-wise",
               file=sys.stderr)
     thr = args.score_threshold if args.score_threshold is not None else PROTOCOL_SCORE_THRESHOLD[args.split]
-    background = _section(cfg, "data").get("target_background", "mean")
-    predictor = GSMRPredictor.from_workdir(args.workdir, step=args.step, score_threshold=thr,
-                                           target_background=background)
+    predictor, background = load_predictor(args, cfg, thr)
     t0 = time.perf_counter()
-    summary, run = evaluate(predictor, reader, args.split, max_images=args.max_images,
+    summary, run = evaluate(predictor, reader, args.split, score_threshold=thr, max_images=args.max_images,
                             batch_size=args.batch_size, workers=args.workers,
                             num_examples=args.examples, background=background,
                             progress=not args.no_progress)
     summary.update(workdir=str(args.workdir), step=predictor.step, data=str(root), data_split=split_name,
                    reader_report=reader.report(), total_s=time.perf_counter() - t0)
-    out = Path(args.out) if args.out else Path(args.workdir) / "eval"
-    out.mkdir(parents=True, exist_ok=True)
-    json_path = out / f"gsmr_{args.split}.json"
-    json_path.write_text(json.dumps(summary, indent=2, sort_keys=True))
-    png = save_examples(out / f"gsmr_{args.split}_predictions.png", run.examples)
+    json_path, png = write_outputs(args, f"gsmr_{args.split}", summary, run.examples)
     print(header_text(summary))
     print()
-    print(format_tables(summary))
+    print_tables(summary)
     print()
     if run.skips.total:
         print(f"queries: {run.skips.report()}")

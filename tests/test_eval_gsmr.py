@@ -59,6 +59,7 @@ class Oracle(nn.Module):
 
     config: GSMRConfig
     theta: float = 0.0
+    score: float = 0.95
 
     def detect(self, scene, target):
         t = target.shape[1] // 2
@@ -80,13 +81,13 @@ class Oracle(nn.Module):
         g = jnp.stack([(x1 + x2) / 2, (y1 + y2) / 2, 0.6 * (x2 - x1), 0.3 * (y2 - y1),
                        jnp.full_like(x1, self.theta)], -1) * found[:, None]
         pad = lambda a: jnp.zeros((a.shape[0], d) + a.shape[1:], jnp.float32).at[:, 0].set(a)
-        return {"boxes": pad(box), "scores": pad(0.95 * found.astype(jnp.float32)),
+        return {"boxes": pad(box), "scores": pad(self.score * found.astype(jnp.float32)),
                 "masks": pad(jnp.ones((s.shape[0], 28, 28)) * found[:, None, None]),
                 "grasps": pad(g), "num_valid": found.astype(jnp.int32)}
 
 
-def predictor(theta=0.0, threshold=0.9):
-    return GSMRPredictor(CONFIG, {}, model=Oracle(CONFIG, theta), score_threshold=threshold)
+def predictor(theta=0.0, threshold=0.05, score=0.95):
+    return GSMRPredictor(CONFIG, {}, model=Oracle(CONFIG, theta, score), score_threshold=threshold)
 
 
 def test_queries_follow_the_protocol(dataset):
@@ -109,20 +110,45 @@ def test_queries_follow_the_protocol(dataset):
 
 def test_oracle_scores_full_marks_and_wrong_angle_fails_grasps(dataset):
     reader = OCIDGrasp(dataset, "validation_0", load_depth=False)
-    summary, run = ev.evaluate(predictor(), reader, "image", batch_size=2, workers=2,
+    summary, run = ev.evaluate(predictor(), reader, "image", score_threshold=0.9, batch_size=2, workers=2,
                                num_examples=2, progress=False)
     assert summary["num_queries"] == 5 and summary["num_images"] == 3
-    for key in ("bbox", "segm"):
-        r = summary[key]
-        assert r["AP"] == pytest.approx(1.0) and r["AP75"] == pytest.approx(1.0)
-        assert r["AR100"] == pytest.approx(1.0) and r["num_tp50"] == 5
-        assert r["GA"] == pytest.approx(1.0) and r["GA50"] == pytest.approx(1.0)
+    for r in (summary, summary["coco_threshold"]):
+        for key in ("bbox", "segm"):
+            assert r[key]["AP"] == pytest.approx(1.0) and r[key]["AP75"] == pytest.approx(1.0)
+            assert r[key]["AR100"] == pytest.approx(1.0) and r[key]["num_tp50"] == 5
+            assert r[key]["GA"] == pytest.approx(1.0) and r[key]["GA50"] == pytest.approx(1.0)
     assert len(run.examples) == 2 and run.examples[0][1]["masks"].shape == (1, H, W)
     # The same detections with the grasp turned 90 degrees: every grasp fails.
     turned, _ = ev.evaluate(predictor(theta=math.pi / 2 - 1e-3), reader, "image", batch_size=4,
                             workers=0, num_examples=0, progress=False)
     assert turned["bbox"]["AP"] == pytest.approx(1.0)
     assert turned["bbox"]["GA"] == 0.0 and turned["segm"]["GA50"] == 0.0
+
+
+def test_both_score_thresholds_from_one_prediction(dataset, capsys):
+    """Right answers at score 0.5: full marks at 0.05 (coco_threshold), none at the
+    protocol's 0.9 (bbox / segm, the keys older readers know); a predictor that cut at
+    0.9 cannot give the 0.05 table, and no threshold below its own cut is accepted."""
+    reader = OCIDGrasp(dataset, "validation_0", load_depth=False)
+    summary, _ = ev.evaluate(predictor(score=0.5), reader, "image", score_threshold=0.9, batch_size=4,
+                             workers=0, num_examples=0, progress=False)
+    assert summary["score_threshold"] == 0.9 and summary["thresholds"]["predicted_at"] == 0.05
+    assert summary["bbox"]["AP"] == 0.0 and summary["segm"]["AR100"] == 0.0 and summary["bbox"]["num_tp50"] == 0
+    coco = summary["coco_threshold"]
+    assert coco["score_threshold"] == 0.05
+    assert coco["bbox"]["AP"] == pytest.approx(1.0) and coco["segm"]["GA50"] == pytest.approx(1.0)
+    ev.print_tables(summary)
+    out = capsys.readouterr().out
+    protocol_at = out.index("score >= 0.9 (GSMR-CNN's image-wise threshold)")
+    coco_at = out.index("score >= 0.05 (as COCO AP is usually reported)")
+    assert protocol_at < coco_at
+    assert out[:coco_at].split("\n")[2].split()[1] == "0.0"           # box AP at 0.9
+    assert out[coco_at:].split("\n")[2].split()[1] == "100.0"         # box AP at 0.05
+    cut, _ = ev.evaluate(predictor(threshold=0.9), reader, "image", workers=0, num_examples=0, progress=False)
+    assert cut["score_threshold"] == 0.9 and cut["coco_threshold"] is None
+    with pytest.raises(ValueError, match="cannot report score threshold"):
+        ev.evaluate(predictor(threshold=0.9), reader, "image", score_threshold=0.7, progress=False)
 
 
 def test_object_wise_categories_and_split_file_from_the_dataset(tmp_path):
@@ -183,6 +209,8 @@ def test_cli_writes_json_png_and_prints_tables(dataset, tmp_path, monkeypatch, c
     assert "object-wise split" in out and "step 123" in out
     saved = json.loads((workdir / "eval" / "gsmr_object.json").read_text())
     assert saved["score_threshold"] == pytest.approx(0.7) and saved["split"] == "object"
+    assert saved["thresholds"]["predicted_at"] == 0.05 and saved["coco_threshold"]["segm"]["AP"] == pytest.approx(1.0)
+    assert "score >= 0.7 (GSMR-CNN's object-wise threshold)" in out
     assert saved["bbox"]["AP"] == pytest.approx(1.0) and saved["segm"]["GA"] == pytest.approx(1.0)
     assert saved["num_queries"] >= 1
     assert (workdir / "eval" / "gsmr_object_predictions.png").stat().st_size > 1000
