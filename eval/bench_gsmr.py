@@ -399,6 +399,7 @@ def count_only(config: dict, batch_size: int, variants) -> dict[str, Any]:
     operand bytes by lever and pass (:func:`eval.profile_summary.matmul_costs`) of each
     variant's training step -- abstract inputs, nothing runs (works on a CPU)."""
     import jax
+    import jax.numpy as jnp
     from eval import profile_summary
     from jaxtog.models.gsmr import dummy_batch
     from train import gsmr, loop
@@ -412,7 +413,11 @@ def count_only(config: dict, batch_size: int, variants) -> dict[str, Any]:
         init_fn, loss_fn = gsmr.make_model_fns(mcfg)
         tx, sched = loop.make_optimizer(cfg["optim"], 10_000)
         mesh = loop.make_mesh(jax.devices()[:1])
-        state = jax.eval_shape(lambda k: loop.create_state(init_fn, tx, k, mesh), jax.random.key(0))
+        # The state create_state would make, as shapes only (nothing is initialised).
+        variables = dict(jax.eval_shape(init_fn, jax.random.key(0)))
+        params = variables.pop("params")
+        state = loop.TrainState(step=jax.ShapeDtypeStruct((), jnp.int32), params=params,
+                                opt_state=jax.eval_shape(tx.init, params), extra=variables)
         batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in dummy_batch(mcfg, batch_size, 0).items()}
         t0 = time.perf_counter()
         lowered = loop.make_train_step(loss_fn, tx, sched, mesh, seed=0).lower(state, batch)

@@ -38,6 +38,7 @@ import sys
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+import numpy as np
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.+?)\s+([a-z][\w\-]*)\((.*)$")
 _COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s*(?:\(.*\))?\s*(?:->\s*.*)?\{\s*$")
 _CALLS = re.compile(r"(?:calls|to_apply|body|condition|branch_computations)=\{?%?([\w.\-, %]+)\}?")
@@ -313,7 +314,8 @@ def _prod(xs) -> int:
 
 
 def _op_flops(ins: dict[str, Any], instrs: dict[str, dict[str, Any]]) -> float | None:
-    """2 x multiply-adds of a convolution or dot (None if its shapes cannot be read)."""
+    """2 x multiply-adds of a convolution (valid taps only, as XLA counts them) or a dot;
+    None if its shapes cannot be read."""
     out = _dims(ins["shape"])
     if out is None or len(ins["operands"]) < 2:
         return None
@@ -327,14 +329,39 @@ def _op_flops(ins: dict[str, Any], instrs: dict[str, dict[str, Any]]) -> float |
             return None
         k = _prod(ldims[1][int(i)] for i in m.group(1).split(",") if i) if m else 1
         return 2.0 * _prod(out[1]) * k
-    m = re.search(r"dim_labels=\w+_(\w+)->", ins["attrs"])
-    rdims = _dims(rhs["shape"])
-    if m is None or rdims is None:
+    m = re.search(r"dim_labels=(\w+)_(\w+)->(\w+)", ins["attrs"])
+    ldims, rdims = _dims(lhs["shape"]), _dims(rhs["shape"])
+    if m is None or ldims is None or rdims is None:
         return None
-    labels = m.group(1)
-    spatial = _prod(rdims[1][i] for i, ch in enumerate(labels) if ch.isdigit())
-    cin = rdims[1][labels.index("i")]
-    return 2.0 * _prod(out[1]) * spatial * cin
+    llab, rlab, olab = m.groups()
+    win = _window(ins["attrs"])
+    taps = 1
+    for d in range(sum(ch.isdigit() for ch in rlab)):       # valid (input, tap) pairs, dim by dim
+        taps *= _valid_taps(ldims[1][llab.index(str(d))], out[1][olab.index(str(d))], rdims[1][rlab.index(str(d))],
+                            *(win[key][d] if d < len(win[key]) else dflt for key, dflt in
+                              (("stride", 1), ("pad_lo", 0), ("lhs_dilate", 1), ("rhs_dilate", 1))))
+    other = _prod(n for ch, n in zip(olab, out[1]) if not ch.isdigit())     # batch x output features
+    return 2.0 * other * taps * rdims[1][rlab.index("i")]
+
+
+def _window(attrs: str) -> dict[str, list[int]]:
+    """``window={size=3x3 stride=2x2 pad=1_1x1_1 lhs_dilate=.. rhs_dilate=..}`` fields."""
+    m = re.search(r"window=\{([^}]*)\}", attrs)
+    out = {"stride": [], "pad_lo": [], "lhs_dilate": [], "rhs_dilate": []}
+    for item in (m.group(1).split() if m else []):
+        key, _, val = item.partition("=")
+        if key == "pad":
+            out["pad_lo"] = [int(p.split("_")[0]) for p in val.split("x")]
+        elif key in out:
+            out[key] = [int(v) for v in val.split("x")]
+    return out
+
+
+def _valid_taps(n: int, o: int, k: int, stride: int, pad_lo: int, lhs_dil: int, rhs_dil: int) -> int:
+    """Output positions x window taps of one spatial dimension that land on an input
+    element (not on padding, nor on a hole of a dilated input): what the conv multiplies."""
+    i = np.arange(o)[:, None] * stride + np.arange(k)[None, :] * rhs_dil - pad_lo
+    return int(np.sum((i >= 0) & (i <= (n - 1) * lhs_dil) & (i % lhs_dil == 0)))
 
 
 def matmul_costs(hlo_text: str) -> dict[str, Any]:
@@ -343,7 +370,8 @@ def matmul_costs(hlo_text: str) -> dict[str, Any]:
     *before* optimisation (``lowered.as_text(dialect="hlo", debug_info=True)``), where each
     op still carries its ``op_name`` and nothing is fused or rewritten to a library call.
     The bytes are a floor for these ops alone: what they move if every other op were fused
-    into them."""
+    into them. Only taps that meet an input element count (padding and the holes of a
+    strided conv's dilated gradient do not)."""
     instrs = parse_hlo(hlo_text)
     by = collections.defaultdict(lambda: [0.0, 0.0])
     total_f = total_b = 0.0

@@ -45,12 +45,17 @@ def test_matmul_costs_count_convolutions_and_dots_by_lever_and_pass():
             jnp.zeros((cout, k), jnp.bfloat16))
     lowered = jax.jit(jax.grad(f, argnums=(0, 1, 2))).lower(*args)
     got = profile_summary.matmul_costs(lowered.as_text(dialect="hlo", debug_info=True))
-    conv = 2 * b * h * w * cout * 9 * cin          # every tap counted, padding included
+    # 3x3 'SAME' on 8 x 8: (3 * 8 - 2)^2 (output, tap) pairs meet an input pixel, not padding.
+    conv = 2 * b * cout * cin * (3 * h - 2) * (3 * w - 2)
     dot = 2 * b * h * w * cout * k
     # Forward: one conv, one dot. Backward: conv data + weight gradients, dot's two.
     assert got["by_scope"]["roi_align (fwd)"]["flops"] == conv
     assert got["by_scope"]["roi_align (bwd)"]["flops"] == 2 * conv
     assert got["flops"] == 3 * conv + 2 * dot
+    # XLA's own count of the forward conv alone agrees.
+    fwd = jax.jit(lambda x, wt: jax.lax.conv_general_dilated(x, wt, (1, 1), "SAME",
+                                                             dimension_numbers=("NHWC", "HWIO", "NHWC")))
+    assert fwd.lower(*args[:2]).cost_analysis()["flops"] == conv
     fwd_bytes = 2 * (b * h * w * cin + 9 * cin * cout + b * h * w * cout)
     assert got["by_scope"]["roi_align (fwd)"]["bytes"] == fwd_bytes
 
