@@ -28,8 +28,8 @@ The steps (Holomjova et al., OS-TOG; the database: :mod:`jaxtog.database`):
 6. **transfer** the reference region onto the matched segment with AffCorrs
    (:mod:`jaxtog.models.affcorrs`), the reference turned by that angle; both crops are
    magnified to ``transfer_size`` (OS-TOG: 256), and the transferred part is mapped back
-   to image pixels (:func:`segment_to_source`, un-padded and resized) and kept
-   inside the matched segment's mask (a grasp centre off the object is no task grasp).
+   to image pixels (:meth:`~jaxtog.data.segments.SegmentTransform.to_source`: un-padded,
+   resized bilinearly, cut at 0.5) and kept inside the matched segment's mask (a grasp centre off the object is no task grasp).
    When the region is the whole object (``""``, or ``"NOT a"`` on an object without
    ``a``) nothing is transferred: the region is the matched segment's mask.
 7. **grasps**: candidates of the oriented grasp detector scoring above
@@ -62,7 +62,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import cv2
 import jax
 import numpy as np
 
@@ -232,34 +231,6 @@ class PartTransfer:
             self._put(self._targets, tkey, tgt, self.target_cache_size)
         prob = ac.transfer_onto_target(ref, tgt, self.affcorrs.config)
         return ac.paste_back(np.asarray(prob[0]), target_image.shape[:2])
-
-
-def into_segment(mask: np.ndarray, t: SegmentTransform) -> np.ndarray:
-    """A source-image ``[H, W]`` mask in a segment's frame: ``[size, size] bool`` (the
-    geometry of :func:`~jaxtog.data.segments.magnified_segment`; bilinear, then >= 0.5)."""
-    x1, y1, x2, y2 = t.box
-    ox, oy = t.offset
-    rw, rh = t.resized
-    small = cv2.resize(np.asarray(mask, np.float32)[y1:y2, x1:x2], (rw, rh), interpolation=cv2.INTER_LINEAR)
-    out = np.zeros((t.size, t.size), bool)
-    out[oy:oy + rh, ox:ox + rw] = small >= 0.5
-    return out
-
-
-def segment_to_source(prob: np.ndarray, t: SegmentTransform) -> np.ndarray:
-    """P(part) ``[size, size]`` on a segment -> ``[H, W] bool`` on the source image.
-
-    Resampled bilinearly (centre-aligned, as the segment's pixels were made) before the
-    cut ``P > 0.5`` (a tie is "not part", as :func:`jaxtog.models.affcorrs.part_mask`): :meth:`SegmentTransform.to_source`'s nearest resize shifts a mask by up to
-    half a source pixel, which costs a small object 4-13 % IoU on the round trip
-    (synthetic 320 x 240 scene: bowl 0.87, marker 0.93; bilinear: 1.00)."""
-    x1, y1, x2, y2 = t.box
-    ox, oy = t.offset
-    rw, rh = t.resized
-    crop = np.asarray(prob, np.float32)[oy:oy + rh, ox:ox + rw]
-    out = np.zeros(t.source_shape, bool)
-    out[y1:y2, x1:x2] = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_LINEAR) > 0.5
-    return out
 
 
 def _rotate(image: np.ndarray, mask: np.ndarray, angle: int) -> np.ndarray:
@@ -445,7 +416,7 @@ class OSTOG:
         if np.array_equal(ref_region, obj.mask):
             return seg_mask.copy()
         ref = self.reference(object_name)
-        part = into_segment(ref_region, ref.transform) & ref.mask
+        part = ref.transform.to_segment(ref_region) & ref.mask
         if not part.any():     # e.g. "NOT a" where a covers the whole reference: nothing to transfer
             return np.zeros_like(seg_mask)
         crop, crop_mask, t = magnified_segment(scene.image, seg_mask, self.transfer_size)
@@ -454,7 +425,7 @@ class OSTOG:
         prob = np.asarray(prob, np.float32)
         if prob.shape != crop_mask.shape:
             raise ValueError(f"transfer returned {prob.shape} for a {crop_mask.shape} crop")
-        return segment_to_source(prob, t) & seg_mask
+        return t.to_source(prob) & seg_mask
 
     def select_grasp(self, candidates: GraspCandidates, region: np.ndarray) -> np.ndarray:
         """``[G] bool``: candidates whose centre pixel lies in ``region [H, W]``."""
@@ -549,4 +520,4 @@ def _timed(fn: Callable, *args) -> tuple[Any, float]:
 
 
 __all__ = ["OSTOG", "OSTOGResult", "check_question", "SceneAnalysis", "Segments", "GraspCandidates", "PartTransfer",
-           "into_segment", "segment_to_source", "ROTATIONS", "STATUSES", "SEGMENT_THRESHOLD", "GRASP_THRESHOLD"]
+           "ROTATIONS", "STATUSES", "SEGMENT_THRESHOLD", "GRASP_THRESHOLD"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxtog.models import affcorrs as ac
-from jaxtog.ostog import OSTOG, ROTATIONS, into_segment
+from jaxtog.ostog import OSTOG, ROTATIONS
 from jaxtog.data.segments import magnified_segment
 
 BLUE, RED, GREEN, DARK = (40, 60, 220), (220, 40, 40), (40, 200, 60), (20, 90, 30)
@@ -221,7 +221,7 @@ def test_every_relation_kind_gives_the_right_region(database, task, want):
         np.testing.assert_array_equal(res.task_region, masks[0])
     else:
         ref = ostog.reference("hammer")
-        np.testing.assert_array_equal(calls[0]["part"], into_segment(want_ref, ref.transform))
+        np.testing.assert_array_equal(calls[0]["part"], ref.transform.to_segment(want_ref))
         assert calls[0]["angle"] == 90
 
 
@@ -343,16 +343,16 @@ def test_real_affcorrs_transfers_the_part_onto_the_matched_object(database):
 
 
 def test_segment_round_trip_is_exact_where_nearest_is_not():
-    """A small disc magnified to 256 and mapped back: bilinear (segment_to_source) gives it
-    back; SegmentTransform.to_source's nearest resize shifts it (why the pipeline does not use it)."""
-    from jaxtog.ostog import segment_to_source
+    """A small disc magnified to 256 and mapped back: bilinear (SegmentTransform.to_source's
+    default, what the pipeline uses) gives it back; the nearest resize shifts it."""
     img = np.zeros((60, 80, 3), np.uint8)
     m = np.zeros((60, 80), np.uint8)
     cv2.ellipse(m, (37, 29), (9, 5), 30, 0, 360, 1, -1)
     m = m > 0
     img[m] = 200
     _, crop_mask, t = magnified_segment(img, m, 256)
-    assert _iou(segment_to_source(crop_mask.astype(np.float32), t), m) == 1.0
-    assert _iou(t.to_source(crop_mask), m) < 0.95
-    back = into_segment(m, t)
+    assert _iou(t.to_source(crop_mask.astype(np.float32)), m) == 1.0
+    assert _iou(t.to_source(crop_mask), m) == 1.0
+    assert _iou(t.to_source(crop_mask, method="nearest"), m) < 0.95
+    back = t.to_segment(m)
     assert _iou(back, crop_mask) > 0.97

@@ -50,10 +50,18 @@ def test_to_source_inverts_the_cut():
     img, mask = _scene()
     _, m, t = magnified_segment(img, mask, size=64)
     np.testing.assert_array_equal(t.to_source(m), mask)
+    np.testing.assert_array_equal(t.to_source(m, method="nearest"), mask)
+    np.testing.assert_array_equal(t.to_segment(mask), m)
     half = m.copy()
     half[:, 32:] = False                                  # left half of the segment
-    back = t.to_source(half)
-    assert back[10:18, 20:28].all() and not back[:, 28:].any()
+    for method in ("bilinear", "nearest"):
+        back = t.to_source(half, method=method)
+        assert back[10:18, 20:28].all() and not back[:, 28:].any()
+    # A probability map: bilinear cuts it at the threshold (a tie is not part).
+    prob = np.where(m, 0.5, 0.0).astype(np.float32)
+    assert not t.to_source(prob).any() and t.to_source(prob, threshold=0.4).sum() == mask.sum()
+    with pytest.raises(ValueError, match="method must be"):
+        t.to_source(m, method="cubic")
 
 
 def test_bad_inputs():

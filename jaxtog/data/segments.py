@@ -4,7 +4,9 @@ A segment is one object cut out of its image: crop to the mask's box, zero the
 background, scale so the longer side fills ``size`` (small objects are magnified, large
 ones shrunk, the aspect ratio kept), and pad the shorter side to ``size`` x ``size``
 (centred, zeros). :class:`SegmentTransform` records the crop, scale and offset so a
-prediction on the segment (e.g. an affordance mask) maps back to the source image.
+prediction on the segment (e.g. an affordance mask) maps back to the source image
+(:meth:`SegmentTransform.to_source`) and a source mask into the segment
+(:meth:`SegmentTransform.to_segment`).
 
 Pixel convention as in the README's Conventions: a box ``(x1, y1, x2, y2)`` covers
 columns x1..x2-1; a segment pixel (i, j) centred at (j + 0.5, i + 0.5) comes from source
@@ -37,15 +39,38 @@ class SegmentTransform:
     size: int
     source_shape: tuple[int, int]
 
-    def to_source(self, seg_mask: np.ndarray) -> np.ndarray:
-        """``[size, size]`` mask on the segment -> ``[H, W] bool`` on the source image."""
+    def to_source(self, seg_mask: np.ndarray, method: str = "bilinear", threshold: float = 0.5) -> np.ndarray:
+        """``[size, size]`` mask or P(part) on the segment -> ``[H, W] bool`` on the source.
+
+        ``method="bilinear"`` (default): resampled centre-aligned, as the segment's pixels
+        were made, then cut ``> threshold`` (a tie is "not part", as
+        :func:`jaxtog.models.affcorrs.part_mask`). ``"nearest"``: nearest-neighbour
+        resize of ``seg_mask > 0``; it shifts a mask by up to half a source pixel, which
+        costs a small object 4-13 % IoU on the round trip (synthetic 320 x 240 scene:
+        bowl 0.87, marker 0.93; bilinear: 1.00)."""
         x1, y1, x2, y2 = self.box
         ox, oy = self.offset
         rw, rh = self.resized
-        crop = np.asarray(seg_mask)[oy:oy + rh, ox:ox + rw].astype(np.uint8)
-        back = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_NEAREST)
+        crop = np.asarray(seg_mask)[oy:oy + rh, ox:ox + rw]
+        if method == "bilinear":
+            back = cv2.resize(crop.astype(np.float32), (x2 - x1, y2 - y1), interpolation=cv2.INTER_LINEAR) > threshold
+        elif method == "nearest":
+            back = cv2.resize((crop > 0).astype(np.uint8), (x2 - x1, y2 - y1), interpolation=cv2.INTER_NEAREST) > 0
+        else:
+            raise ValueError(f"method must be 'bilinear' or 'nearest', got {method!r}")
         out = np.zeros(self.source_shape, bool)
-        out[y1:y2, x1:x2] = back > 0
+        out[y1:y2, x1:x2] = back
+        return out
+
+    def to_segment(self, mask: np.ndarray) -> np.ndarray:
+        """A source-image ``[H, W]`` mask in the segment's frame: ``[size, size] bool``
+        (the geometry of :func:`magnified_segment`; bilinear, then >= 0.5)."""
+        x1, y1, x2, y2 = self.box
+        ox, oy = self.offset
+        rw, rh = self.resized
+        small = cv2.resize(np.asarray(mask, np.float32)[y1:y2, x1:x2], (rw, rh), interpolation=cv2.INTER_LINEAR)
+        out = np.zeros((self.size, self.size), bool)
+        out[oy:oy + rh, ox:ox + rw] = small >= 0.5
         return out
 
 
