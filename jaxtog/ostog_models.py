@@ -23,12 +23,12 @@ input resolution by :func:`~jaxtog.predict.map_detections`. The model call compi
 
 A workdir's ``config.json`` needs a ``model`` section of the model config's fields
 (:class:`~jaxtog.models.mask_rcnn.MaskRCNNConfig`,
-:class:`~jaxtog.models.grasp_rcnn.GraspRCNNConfig`; the matcher's ``trunk``,
+:class:`~jaxtog.models.grasp_rcnn.GraspRCNNConfig`, read by
+:func:`jaxtog.predict.model_config_from` like GSMR-CNN's; the matcher's ``trunk``,
 ``embed_dim``, ``norm``, ``dtype``) -- what ``train.loop`` writes.
 """
 from __future__ import annotations
 
-import dataclasses
 from functools import partial
 from pathlib import Path
 from typing import Any, Mapping
@@ -37,24 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtog.predict import boxes_to_input, grasps_to_input, letterbox, map_detections
+from jaxtog.predict import boxes_to_input, grasps_to_input, letterbox, map_detections, model_config_from
 from jaxtog.workdir import read_config, restore_variables
-
-def config_from_section(cls: type, config: Mapping[str, Any], where: str) -> Any:
-    """``cls(**config["model"])`` with JSON lists as tuples; a missing section or an
-    unknown field is a ValueError naming ``where`` and the known fields."""
-    section = config.get("model")
-    if not isinstance(section, Mapping):
-        raise ValueError(f"{where}: needs a 'model' section of {cls.__name__} fields")
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(section) - fields)
-    if unknown:
-        raise ValueError(f"{where}: unknown model settings {unknown}; {cls.__name__} has {sorted(fields)}")
-    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items()}
-    try:
-        return cls(**kw)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: model section: {e}") from None
 
 
 def _check_image(image: Any) -> np.ndarray:
@@ -78,7 +62,7 @@ class _Detector:
     @classmethod
     def _build(cls, model_cls: type, config_cls: type, workdir: str | Path, step: int | None,
                score_threshold: float | None = None):
-        config = config_from_section(config_cls, read_config(workdir), str(Path(workdir) / "config.json"))
+        config = model_config_from(read_config(workdir), str(Path(workdir) / "config.json"), config_cls)
         if score_threshold is not None:     # the model's own cut (inside detect), replacing the config's
             config = config.replace(detection_score_threshold=float(score_threshold))
         variables, step = restore_variables(workdir, step)
@@ -99,9 +83,7 @@ class _Detector:
 
 @partial(jax.jit, static_argnames=("height", "width"))
 def _map_segments(det, scale, height: int, width: int):
-    # map_detections maps GSMR-CNN's outputs, grasps included; the segmenter has none.
-    b, d = det["scores"].shape
-    out = map_detections({**det, "grasps": jnp.zeros((b, d, 5), jnp.float32)}, scale, height, width)
+    out = map_detections({k: det[k] for k in ("boxes", "scores", "masks", "num_valid")}, scale, height, width)
     return {k: out[k] for k in ("boxes", "scores", "masks", "num_valid")}
 
 
@@ -204,4 +186,4 @@ class MatcherEmbedder:
         return np.asarray(self._apply(self.reference_variables, jnp.asarray(segments)))
 
 
-__all__ = ["SegmenterPredictor", "GraspDetectorPredictor", "MatcherEmbedder", "config_from_section"]
+__all__ = ["SegmenterPredictor", "GraspDetectorPredictor", "MatcherEmbedder"]

@@ -141,13 +141,14 @@ def map_detections(det: Mapping[str, jax.Array], scale: jax.Array, height: int, 
 
     Args:
       det: the model's ``detect`` output: ``boxes [B, D, 4]``, ``scores [B, D]``,
-        ``masks [B, D, M, M]`` probabilities, ``grasps [B, D, 5]``, ``num_valid [B]``.
+        ``masks [B, D, M, M]`` probabilities, ``num_valid [B]`` and, from a model with
+        a grasp head, ``grasps [B, D, 5]`` (a segmenter has none).
       scale: ``[B]`` model pixels per input pixel.
       height, width: the input image size.
       pack: return ``masks_packed [B, D, H, ceil(W / 8)] uint8`` (np.packbits layout,
         8x less to copy to the host) instead of ``masks [B, D, H, W] bool``.
     Returns:
-      ``boxes``, ``scores``, ``grasps``, ``num_valid``, masks as above, and with
+      ``boxes``, ``scores``, ``grasps`` (when given), ``num_valid``, masks as above, and with
       ``with_logits`` ``mask_logits [B, D, M, M]`` (from the probabilities, clipped).
       Slots past ``num_valid`` are zero / False.
     """
@@ -162,9 +163,10 @@ def map_detections(det: Mapping[str, jax.Array], scale: jax.Array, height: int, 
     out = {
         "boxes": clip_boxes(raw_boxes, height, width) * vf[..., None],
         "scores": det["scores"].astype(jnp.float32) * vf,
-        "grasps": grasps_to_input(det["grasps"].astype(jnp.float32), scale) * vf[..., None],
         "num_valid": num_valid,
     }
+    if "grasps" in det:
+        out["grasps"] = grasps_to_input(det["grasps"].astype(jnp.float32), scale) * vf[..., None]
     if pack:
         out["masks_packed"] = jnp.packbits(masks, axis=-1)
     else:
@@ -180,24 +182,28 @@ def map_detections(det: Mapping[str, jax.Array], scale: jax.Array, height: int, 
 # read_workdir_config and restore_variables are its read_config and restore_variables.
 
 
-def model_config_from(config: Mapping[str, Any], where: str = "config") -> Any:
-    """The :class:`~jaxtog.models.gsmr.GSMRConfig` of a training config dict.
+def model_config_from(config: Mapping[str, Any], where: str = "config", cls: type | None = None) -> Any:
+    """The model config of a training config dict: ``cls(**config["model"])``.
 
-    Reads the ``model`` section (GSMRConfig fields); JSON lists become tuples. Unknown
-    fields are an error naming them (:class:`jaxtog.configs.ConfigError`, a ValueError)."""
+    ``cls`` is a model config dataclass, by default
+    :class:`~jaxtog.models.gsmr.GSMRConfig` (the segmenter's and grasp detector's
+    predictors and :mod:`train.detection` pass theirs). JSON lists become tuples. A
+    missing section, an unknown field or a value the config rejects is a
+    :class:`jaxtog.configs.ConfigError` (a ValueError) naming ``where`` and the fields."""
     import dataclasses
-    from jaxtog.models.gsmr import GSMRConfig
+    if cls is None:
+        from jaxtog.models.gsmr import GSMRConfig as cls
     section = config.get("model")
     if not isinstance(section, Mapping):
-        raise ConfigError(f"{where}: needs a 'model' section of GSMRConfig fields, got "
-                         f"{type(section).__name__ if section is not None else 'none'}")
-    fields = {f.name for f in dataclasses.fields(GSMRConfig)}
+        raise ConfigError(f"{where}: needs a 'model' section of {cls.__name__} fields, got "
+                          f"{type(section).__name__ if section is not None else 'none'}")
+    fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(section) - fields)
     if unknown:
-        raise ConfigError(f"{where}: unknown model settings {unknown}; GSMRConfig has {sorted(fields)}")
+        raise ConfigError(f"{where}: unknown model settings {unknown}; {cls.__name__} has {sorted(fields)}")
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items()}
     try:
-        return GSMRConfig(**kw)
+        return cls(**kw)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: model section: {e}") from None
 

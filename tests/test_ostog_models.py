@@ -10,8 +10,8 @@ import pytest
 
 from jaxtog.models.grasp_rcnn import GraspRCNNConfig, tiny_grasp_rcnn_config
 from jaxtog.models.mask_rcnn import tiny_mask_rcnn_config
-from jaxtog.ostog_models import (GraspDetectorPredictor, MatcherEmbedder, SegmenterPredictor,
-                                 config_from_section)
+from jaxtog.ostog_models import GraspDetectorPredictor, MatcherEmbedder, SegmenterPredictor
+from jaxtog.predict import model_config_from
 from jaxtog.workdir import checkpoint_manager, save_checkpoint, write_config
 
 
@@ -87,12 +87,12 @@ def test_predictors_map_model_frame_outputs_to_a_half_size_input():
 
 
 def test_config_section_errors_name_the_file_and_field():
-    with pytest.raises(ValueError, match=r"cfg.json: unknown model settings \['bogus'\]"):
-        config_from_section(GraspRCNNConfig, {"model": {"bogus": 1}}, "cfg.json")
-    with pytest.raises(ValueError, match="needs a 'model' section"):
-        config_from_section(GraspRCNNConfig, {}, "cfg.json")
-    c = config_from_section(GraspRCNNConfig, {"model": {"image_size": [64, 96]}}, "x")
-    assert c.image_size == (64, 96)
+    with pytest.raises(ValueError, match=r"cfg.json: unknown model settings \['bogus'\]; GraspRCNNConfig has"):
+        model_config_from({"model": {"bogus": 1}}, "cfg.json", GraspRCNNConfig)
+    with pytest.raises(ValueError, match="cfg.json: needs a 'model' section of GraspRCNNConfig fields"):
+        model_config_from({}, "cfg.json", GraspRCNNConfig)
+    c = model_config_from({"model": {"image_size": [64, 96]}}, "x", GraspRCNNConfig)
+    assert type(c) is GraspRCNNConfig and c.image_size == (64, 96)
 
 
 def test_matcher_from_workdir_uses_the_frozen_reference_stream(tmp_path):

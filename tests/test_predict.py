@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxtog.models.gsmr import GSMRCNN, GSMRConfig
-from jaxtog.predict import (GSMRPredictor, boxes_to_input, grasps_to_input, letterbox,
+from jaxtog.predict import (GSMRPredictor, boxes_to_input, grasps_to_input, letterbox, map_detections,
                             paste_mask_probs, paste_masks, prepare_target, restore_variables,
                             unpack_masks)
 
@@ -114,6 +114,22 @@ def test_stub_predictions_map_back_to_a_half_size_input(stub_predictor):
     assert not out["masks"][2:].any() and not out["boxes"][2:].any()    # invalid slots zero
     assert out["scores"][2] == 0                                        # past num_valid
     assert out["mask_logits"].shape == (4, 28, 28) and out["mask_logits"][0].min() > 10
+
+
+def test_map_detections_without_grasps():
+    """A segmenter's detections (no grasp head) map like GSMR-CNN's, with no grasps out."""
+    det = {"boxes": jnp.array([[[20., 10., 60., 50.], [0., 0., 0., 0.]]]), "scores": jnp.array([[0.8, 0.3]]),
+           "masks": jnp.ones((1, 2, 28, 28)), "num_valid": jnp.array([1]),
+           "grasps": jnp.array([[[40., 30., 10., 4., 0.2], [1., 1., 1., 1., 1.]]])}
+    mapped = jax.jit(map_detections, static_argnames=("height", "width"))    # one compile each, not per op
+    full = mapped(det, jnp.array([2.0]), height=30, width=40)
+    bare = mapped({k: v for k, v in det.items() if k != "grasps"}, jnp.array([2.0]), height=30, width=40)
+    assert "grasps" not in bare and set(full) == set(bare) | {"grasps"}
+    for k in bare:
+        np.testing.assert_array_equal(np.asarray(bare[k]), np.asarray(full[k]))
+    np.testing.assert_allclose(np.asarray(full["grasps"][0]), [[20, 15, 5, 2, 0.2], [0, 0, 0, 0, 0]], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(bare["boxes"][0, 0]), [10, 5, 30, 25])
+    assert int(np.asarray(bare["masks"][0, 0]).sum()) == 20 * 20 and not np.asarray(bare["masks"][0, 1]).any()
 
 
 def test_stub_batch_equals_single_and_packing(stub_predictor):

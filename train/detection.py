@@ -36,7 +36,7 @@ from jaxtog import configs
 from jaxtog import workdir as workdirs
 from jaxtog.data.detection_batches import DetectionExampleConfig, detect_format, model_inputs, open_dataset
 from jaxtog.data.io import DatasetError
-from jaxtog.ostog_models import config_from_section
+from jaxtog.predict import model_config_from
 from train import loop
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -92,11 +92,9 @@ def apply_override(det: Detector, config: dict[str, Any], item: str) -> None:
 
 
 def model_config(det: Detector, config: Mapping[str, Any]):
-    """The model config of ``config["model"]`` (the reading the predictors use)."""
-    try:
-        return config_from_section(det.config_cls, config, "config")
-    except ValueError as e:
-        raise configs.ConfigError(str(e)) from None
+    """The model config of ``config["model"]`` (the reading the predictors use:
+    :func:`jaxtog.predict.model_config_from`; errors are ConfigErrors)."""
+    return model_config_from(config, "config", det.config_cls)
 
 
 def example_config(config: Mapping[str, Any], mcfg) -> DetectionExampleConfig:

@@ -73,12 +73,7 @@ def apply_override(config: dict[str, Any], item: str) -> None:
 def model_config(config: Mapping[str, Any]):
     """The :class:`~jaxtog.models.gsmr.GSMRConfig` of ``config["model"]`` (the same
     reading as the predictor's, so training and inference agree)."""
-    try:
-        return model_config_from(config, "config")
-    except configs.ConfigError:
-        raise
-    except ValueError as e:
-        raise configs.ConfigError(str(e)) from None
+    return model_config_from(config, "config")          # errors are ConfigErrors
 
 
 def example_config(config: Mapping[str, Any], mcfg) -> ExampleConfig:
