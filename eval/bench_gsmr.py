@@ -146,7 +146,10 @@ def measure_ceilings(iters: int = 20) -> dict[str, Any]:
 def cache_entries() -> int | None:
     """Files in the persistent compile cache (None when none is configured)."""
     import jax
-    d = jax.config.jax_compilation_cache_dir
+    try:
+        d = jax.config.read("jax_compilation_cache_dir")
+    except (AttributeError, KeyError):
+        d = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     return sum(1 for _ in Path(d).rglob("*")) if d and Path(d).is_dir() else None
 
 
