@@ -28,12 +28,13 @@ module does not import :mod:`eval.sim_sources`, so the two form no import cycle)
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from jaxtog.data.io import DatasetError, MissingFileError
+from sim import json_values as jv
 from sim import trial_data as td
 
 MODELS = ("segmenter", "matcher", "grasp_detector")
@@ -44,18 +45,37 @@ def _rate(k: int, n: int) -> str:
 
 
 def run_settings(run: str | Path) -> dict:
-    """The sub-model workdirs and pipeline settings of an OS-TOG run folder (module doc)."""
+    """The sub-model workdirs and pipeline settings of an OS-TOG run folder (module doc);
+    a broken ``ostog.json`` or a missing workdir is a DatasetError naming the file."""
     run = Path(run)
     spec = run / "ostog.json"
-    settings = json.loads(spec.read_text()) if spec.is_file() else {}
+    settings = jv.read_json(spec, "OS-TOG run settings") if spec.is_file() else {}
     if not isinstance(settings, dict):
-        raise SystemExit(f"{spec}: expected a JSON object")
+        raise DatasetError(f"{spec}: expected a JSON object")
+    try:
+        for key in ("extractor", "affcorrs_preset"):
+            if key in settings:
+                jv.text(settings[key], "", key=key)
+        for key in ("segment_threshold", "grasp_threshold"):
+            if settings.get(key) is not None:
+                jv.number(settings[key], "", 0.0, 1.0, key=key)
+        if settings.get("max_match_distance") is not None:
+            jv.number(settings["max_match_distance"], "", 0.0, 1e6, key="max_match_distance")
+        if "max_segments" in settings:
+            jv.integer(settings["max_segments"], "", 1, 1000, key="max_segments")
+        for k, item in enumerate(jv.field(settings, "affcorrs_set", "settings", list)
+                                 if "affcorrs_set" in settings else []):
+            jv.text(item, f"affcorrs_set[{k}]")
+        for m in MODELS:
+            jv.text(settings.get(m, m), "", key=m)
+    except jv.BadValue as e:
+        raise DatasetError(f"{spec}: {e}") from None
     for m in MODELS:
         p = Path(settings.get(m, m))
         settings[m] = str(p if p.is_absolute() else run / p)
         if not (Path(settings[m]) / "config.json").is_file():
-            raise SystemExit(f"--grasps ostog: no {m} workdir at {settings[m]} (expected RUN/{m}/config.json "
-                             f"or a path in {spec})")
+            raise MissingFileError(f"--grasps ostog: no {m} workdir at {settings[m]} (expected RUN/{m}/config.json "
+                                   f"or a path in {spec})")
     return settings
 
 

@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from jaxtog.data.schema import SkipCounter
 from sim import trial_data as td
 
 GRASP_SOURCES: dict[str, Callable[[argparse.Namespace], "GraspSource"]] = {}
@@ -53,21 +54,17 @@ class GroundTruthSource(GraspSource):
 
     def __init__(self, args: argparse.Namespace):
         self.pose = getattr(args, "gt_pose", "image")
+        self.skips = SkipCounter()           # labels left out by the reader (td.read_labels)
 
     def requests(self, images, n, rng):
         reqs = []
         for img in images:
-            grasps, meta = td.read_labels(img)
+            grasps, meta = td.read_labels(img, self.skips)
             for k, (g, m) in enumerate(zip(grasps, meta)):
-                w = m.get("world", {})
-                world = None
-                if self.pose == "world" and w:
-                    ax = w["axis"]
-                    world = td.gp.WorldGrasp(np.asarray(w["centre"], np.float64), math.atan2(ax[1], ax[0]),
-                                             float(w["opening"]), float(w["jaw"]))
+                world = td.label_world_grasp(m) if self.pose == "world" else None
                 reqs.append(td.TrialRequest(img, int(m["instance_id"]), g, world,
                                             {"label": k, "label_part": m.get("part", ""),
-                                             "label_world": w}))
+                                             "label_world": m.get("world", {})}))
         if n and len(reqs) > n:
             reqs = [reqs[i] for i in np.sort(rng.choice(len(reqs), n, replace=False))]
         return reqs
@@ -86,6 +83,8 @@ class GroundTruthSource(GraspSource):
                 skips[r["skipped"]] = skips.get(r["skipped"], 0) + 1
         for why, k in sorted(skips.items()):
             lines.append(f"    skipped {k}: {why}")
+        if self.skips.total:
+            lines.append(f"  labels the reader left out: {self.skips.report()}")
         modes = {"missed (no pad touched it)": 0, "slipped (touched, not held)": 0,
                  "held but slid down the pads": 0}
         for r in stable:
@@ -107,7 +106,8 @@ class GroundTruthSource(GraspSource):
         for cat, (k, n) in sorted(by_cat.items(), key=lambda kv: kv[1][0] / max(kv[1][1], 1)):
             lines.append(f"  {cat:14s} {_rate(k, n):>16s}")
         summary = {"label_quality": ok / len(stable) if stable else float("nan"), "stable_trials": len(stable),
-                   "unstable": len(ran) - len(stable), "skipped": skips, "failure_modes": modes,
+                   "unstable": len(ran) - len(stable), "skipped": skips, "labels_left_out": dict(self.skips.counts),
+                   "failure_modes": modes,
                    "per_category": {c: {"success": k, "trials": n} for c, (k, n) in by_cat.items()}}
         pose = _pose_errors(ran)
         if pose:

@@ -1,7 +1,6 @@
 """A contact sheet PNG of a synthetic dataset (``python -m sim.make_dataset --sheet PNG``)."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ def contact_sheet(root: str | Path, out: str | Path, scenes: int = 4, size: int 
     from jaxtog import viz
     from jaxtog.data.io import read_label_image
     from jaxtog.data.ocid import OCIDGrasp
+    from jaxtog.database import load_database
     root = Path(root)
     reader = OCIDGrasp(root, None)
     tiles = []
@@ -29,18 +29,15 @@ def contact_sheet(root: str | Path, out: str | Path, scenes: int = 4, size: int 
         s.affordance_masks = np.stack([(bits >> k) & 1 > 0 for k in range(len(AFFORDANCES))])
         tiles.append(viz.draw_sample(s, size=size, max_grasps=8, title=p["rgb"].name))
     top = viz.make_grid(tiles, cols=2)
-    db = json.loads((root / "reference" / "database.json").read_text())
+    db = load_database(root / "reference" / "database.json")
     thumbs = []
-    for o in db["objects"]:
-        ref = root / "reference"
-        img = cv2.imread(str(ref / o["img_path"]))[..., ::-1]
-        aff = np.stack([cv2.imread(str(ref / a["mask_path"]), 0) > 127 for a in o["affordances"]])
-        full = np.zeros((len(AFFORDANCES),) + aff.shape[1:], bool)
-        for a, m in zip(o["affordances"], aff):
-            full[affordance_id(a["name"]) - 1] = m
-        pic = viz.overlay_affordances(img, full, alpha=0.45, legend=False)
+    for o in db.objects.values():
+        full = np.zeros((len(AFFORDANCES),) + o.mask.shape, bool)
+        for name, m in o.parts.items():
+            full[affordance_id(name) - 1] = m
+        pic = viz.overlay_affordances(o.image, full, alpha=0.45, legend=False)
         pic = cv2.resize(pic, (top.shape[1] // 8 - 6, (top.shape[1] // 8 - 6) * 3 // 4), interpolation=cv2.INTER_AREA)
-        viz.put_label(pic, o["name"], (2, 2))
+        viz.put_label(pic, o.name, (2, 2))
         thumbs.append(pic)
     strip = viz.make_grid(thumbs, cols=8)[:, :top.shape[1]]
     strip = np.pad(strip, ((0, 0), (0, top.shape[1] - strip.shape[1]), (0, 0)), constant_values=255)

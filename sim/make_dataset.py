@@ -67,7 +67,9 @@ from typing import Sequence
 import numpy as np
 
 from jaxtog.affordances import AFFORDANCES
+from jaxtog.data.io import DatasetError
 from sim.dataset_config import DatasetConfig, instance_seed
+from sim.json_values import read_json
 from sim.label_images import (check_grasps, fit_to_mask, geom_luts, grasp_corners_text, part_code, project_grasps,
                               subsample, written_grasps)
 from sim.labels import GripperParams, Grasps3D, object_grasps
@@ -406,13 +408,15 @@ def generate(out: str | Path, cfg: DatasetConfig, workers: int = 1, progress: bo
     out.mkdir(parents=True, exist_ok=True)
     meta_path = out / "dataset.json"
     if meta_path.is_file():
-        held = json.loads(meta_path.read_text())
+        held = read_json(meta_path, "dataset.json")
+        if not isinstance(held, dict):
+            raise DatasetError(f"{meta_path}: not a dataset.json object")
         if held.get("version") != VERSION:
-            raise ValueError(f"{out} holds a dataset of version {held.get('version')!r} ({meta_path}); this "
+            raise DatasetError(f"{out} holds a dataset of version {held.get('version')!r} ({meta_path}); this "
                              f"code writes version {VERSION!r}: use another --out")
         old = held.get("config")
         if old != cfg.to_json():
-            raise ValueError(f"{out} holds a dataset made with other settings ({meta_path}: {old}); "
+            raise DatasetError(f"{out} holds a dataset made with other settings ({meta_path}: {old}); "
                              f"use another --out or the same settings ({cfg.to_json()})")
     _write_meta(out, cfg, complete=False)
     (out / "scenes").mkdir(exist_ok=True)
@@ -525,7 +529,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not a.out:
         print("python -m sim.make_dataset: --out DIR is required", file=sys.stderr)
         return 2
-    res = generate(a.out, cfg, workers=a.workers, progress=not a.no_progress)
+    try:
+        res = generate(a.out, cfg, workers=a.workers, progress=not a.no_progress)
+    except DatasetError as e:       # another version or other settings in --out, a broken dataset.json
+        print(f"python -m sim.make_dataset: {e}", file=sys.stderr)
+        return 2
     print(f"wrote {res['generated']} scenes to {a.out} in {res['seconds']:.1f} s "
           f"({cfg.scenes} total, views {','.join(views)})")
     if a.sheet:

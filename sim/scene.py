@@ -41,9 +41,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sim.objects import CATEGORIES, MATERIALS, ObjectModel, class_id, get_category, make_object
+from jaxtog.data.io import DatasetError
+from sim.json_values import BadValue, read_json
+from sim.objects import MATERIALS, ObjectModel, class_id, get_category, make_object
 from sim.objects.primitives import (GeomArray, aabb, axis_angle_quat, column_extent, geom_array,
-                                    quat_mul, quat_to_mat)
+                                    quat_mul)
+from sim.scene_checks import check_scene_json
 
 FORMAT = "jaxtog-sim-scene/1"
 TABLE_HALF = (1.2, 1.2, 0.02)      # top surface at z = 0
@@ -55,7 +58,7 @@ TEXTURE_BANKS = 256
 TEXREPEAT = {"table": 1.6, "wood": 12.0, "speckle": 20.0, "stripes": 10.0, "metal": 15.0, "floor": 2.0}
 
 
-class SceneError(ValueError):
+class SceneError(DatasetError):
     """A scene file is malformed; the message names the file and field."""
 
 
@@ -214,51 +217,31 @@ def save_scene(spec: SceneSpec, path: str | Path) -> None:
 
 
 def load_scene(path: str | Path) -> SceneSpec:
-    """Read a scene JSON written by :mod:`sim.make_dataset`; errors name file and field."""
-    path = Path(path)
+    """Read a scene JSON written by :mod:`sim.make_dataset`. A file that cannot be read is
+    a :class:`jaxtog.data.io.DatasetError` naming it, a wrong value a :class:`SceneError`
+    (one too) naming the file and the field."""
+    return scene_from_json(read_json(path, "scene JSON"), str(path))
+
+
+def scene_from_json(d: Any, where: str = "scene") -> SceneSpec:
+    """A :class:`SceneSpec` from parsed scene JSON, once :func:`sim.scene_checks.check_scene_json`
+    found every value usable (else :class:`SceneError` naming ``where`` and the field)."""
     try:
-        d = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise SceneError(f"{path}: cannot read scene JSON ({e})") from None
-    return scene_from_json(d, str(path))
-
-
-def scene_from_json(d: dict, where: str = "scene") -> SceneSpec:
-    def need(obj, key, ctx):
-        if key not in obj:
-            raise SceneError(f"{where}: {ctx} lacks field {key!r}")
-        return obj[key]
-
-    if d.get("format") != FORMAT:
-        raise SceneError(f"{where}: format {d.get('format')!r}, expected {FORMAT!r}")
-    objects = []
-    for i, o in enumerate(need(d, "objects", "scene")):
-        ctx = f"objects[{i}]"
-        parts = need(o, "parts", ctx)
-        for j, p in enumerate(parts):
-            for k, g in enumerate(need(p, "geoms", f"{ctx}.parts[{j}]")):
-                t = need(g, "type", f"{ctx}.parts[{j}].geoms[{k}]")
-                if t not in ("box", "capsule", "sphere"):
-                    raise SceneError(f"{where}: {ctx}.parts[{j}].geoms[{k}].type {t!r} is not box/capsule/sphere")
-        cat = need(o, "category", ctx)
-        if cat not in CATEGORIES:
-            raise SceneError(f"{where}: {ctx}.category {cat!r} unknown")
-        objects.append(ObjectInstance(int(need(o, "instance_id", ctx)), cat, int(need(o, "seed", ctx)),
-                                      np.asarray(need(o, "pos", ctx), np.float64),
-                                      np.asarray(need(o, "quat", ctx), np.float64), parts))
-    cams = {}
-    for name, c in d.get("cameras", {}).items():
-        ctx = f"cameras[{name!r}]"
-        cams[name] = CameraSpec(name, float(need(c, "fovy", ctx)), int(need(c, "width", ctx)),
-                                int(need(c, "height", ctx)), np.asarray(need(c, "pos", ctx), np.float64),
-                                np.asarray(need(c, "xmat", ctx), np.float64).reshape(3, 3))
+        check_scene_json(d, FORMAT)
+    except BadValue as e:
+        raise SceneError(f"{where}: {e}") from None
+    objects = [ObjectInstance(o["instance_id"], o["category"], o["seed"], np.asarray(o["pos"], np.float64),
+                              np.asarray(o["quat"], np.float64), o["parts"]) for o in d["objects"]]
+    cams = {name: CameraSpec(name, float(c["fovy"]), c["width"], c["height"], np.asarray(c["pos"], np.float64),
+                             np.asarray(c["xmat"], np.float64))
+            for name, c in d.get("cameras", {}).items()}
     table = d.get("table", {})
     return SceneSpec(objects=objects, cameras=cams, lights=d.get("lights", []),
                      headlight=d.get("headlight", {}),
                      texture_seed=int(d.get("appearance", {}).get("texture_seed", 0)),
                      scene_index=int(d.get("scene_index", 0)), seed=int(d.get("seed", 0)),
                      view=d.get("view"), timestep=float(d.get("physics", {}).get("timestep", 0.002)),
-                     table_half=tuple(table.get("size", TABLE_HALF)))
+                     table_half=tuple(float(v) for v in table.get("size", TABLE_HALF)))
 
 
 def object_primitives(spec: SceneSpec) -> list[dict]:

@@ -11,21 +11,31 @@ World per trial (:class:`BuildOptions`): by default the target object alone on t
 in its settled pose; ``clutter = K`` adds the K nearest other objects of the scene. A
 target that rests on another object (its lowest point above the table) cannot stand
 alone: such requests are skipped with a reason unless clutter holds its neighbours.
+
+Reading follows the rule of :mod:`jaxtog.data.io`: a file that cannot be read raises a
+:class:`~jaxtog.data.io.DatasetError` naming it; a label that is wrong is left out and
+counted (:func:`read_labels`); nothing non-finite, non-positive or absurd reaches a trial
+batch (the scene JSON is checked by :func:`sim.scene.load_scene`, every world grasp by
+:func:`world_grasp_fault`).
 """
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from jaxtog.data.io import DatasetError, read_depth_mm, read_rectangles, require_file
+from jaxtog.data.io import (DatasetError, MissingFileError, check_size, read_depth_mm, read_rectangles, require_file,
+                            text_lines)
+from jaxtog.data.schema import SkipCounter, grasp_faults
 from jaxtog.geometry import corners_to_grasp
 from sim import grasp_pose as gp
+from sim import json_values as jv
 from sim import trial_world as tw
 from sim import trials as tr
+from sim.scene import load_scene
 
 TABLE_Z = 0.0                     # the synthetic world's table top (sim.scene)
 SUPPORTED_TOL = 0.006             # lowest point this far above the table = resting on others
@@ -48,7 +58,9 @@ class ImageRecord:
 
 def discover_images(root: str | Path, split: str | None = None) -> list[ImageRecord]:
     """Images listed in ``root/data_split/<split>.txt`` (``"<sequence>,<image>"`` lines), or
-    every ``scenes/*/Annotations/*.txt`` when ``split`` is None."""
+    every ``scenes/*/Annotations/*.txt`` when ``split`` is None. A listed image without its
+    rectangle file raises naming the file and the split entry."""
+    from jaxtog.data.ocid import read_split
     root = Path(root)
     if split is None:
         anns = sorted(root.glob("scenes/*/Annotations/*.txt"))
@@ -57,29 +69,113 @@ def discover_images(root: str | Path, split: str | None = None) -> list[ImageRec
         return [ImageRecord(a.parent.parent, a.stem) for a in anns]
     path = require_file(root / "data_split" / f"{split}.txt", "split file")
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        parts = line.strip().split(",")
-        if len(parts) != 2:
-            raise DatasetError(f"{path}:{lineno}: expected '<sequence>,<image>', got {line.strip()!r}")
-        out.append(ImageRecord(root / parts[0], Path(parts[1]).stem))
+    for seq, name in read_split(path):
+        img = ImageRecord(root / seq, Path(name).stem)
+        try:
+            require_file(img.path("Annotations", "txt"), "rectangle file")
+        except MissingFileError as e:
+            raise MissingFileError(f"{e} (entry '{seq},{name}' of {path})") from None
+        out.append(img)
     return out
 
 
-def read_labels(img: ImageRecord) -> tuple[np.ndarray, list[dict]]:
-    """``([R, 5] image grasps, R grasp_meta records)`` of one image, in file order."""
+# Reasons a grasp_meta record (and its rectangle) is left out of the trials.
+SKIP_LABEL_RECORD = "grasp_meta record malformed or out of range"
+
+
+def _checked_label(m: Any, where: str) -> dict:
+    """A grasp_meta record whose values can go into a trial, or BadValue naming the field."""
+    jv.integer(jv.field(m, "instance_id", where), f"{where}.instance_id", 1, 255)
+    for key in ("category", "part"):
+        if key in m:
+            jv.text(m[key], f"{where}.{key}")
+    affordances = m.get("affordances", [])
+    if not isinstance(affordances, list):
+        raise jv.BadValue(f"{where}.affordances must be a list of names")
+    for k, a in enumerate(affordances):
+        jv.text(a, f"{where}.affordances[{k}]")
+    w = m.get("world")
+    if w is not None:
+        ww = f"{where}.world"
+        jv.numbers(jv.field(w, "centre", ww), 3, f"{ww}.centre")
+        ax = jv.numbers(jv.field(w, "axis", ww), (2, 3), f"{ww}.axis", -2.0, 2.0)
+        if math.hypot(ax[0], ax[1]) < 1e-6:
+            raise jv.BadValue(f"{ww}.axis has no direction in the table plane")
+        for key in ("opening", "jaw"):
+            jv.number(jv.field(w, key, ww), f"{ww}.{key}", hi=1.0, positive=True)
+        for key in ("width", "top_z", "bottom_z", "grasp_z"):
+            if key in w:
+                jv.number(w[key], f"{ww}.{key}")
+    return m
+
+
+def read_labels(img: ImageRecord, skips: SkipCounter | None = None) -> tuple[np.ndarray, list[dict]]:
+    """``([R, 5] image grasps, R grasp_meta records)`` of one image, in file order.
+
+    Files that cannot be read, or whose rectangle and record counts differ, raise a
+    DatasetError naming them. A rectangle that is NaN, not positive-sized or far outside
+    the image (:func:`jaxtog.data.schema.grasp_faults`, image size from the view's camera
+    in the scene JSON), or whose record is malformed (:func:`_checked_label`: instance id,
+    finite 3D grasp with positive opening and jaw), is left out with its record and
+    counted in ``skips``.
+    """
     ann = img.path("Annotations", "txt")
-    meta_path = require_file(img.path("grasp_meta", "json"), "grasp_meta file")
-    try:
-        meta = json.loads(meta_path.read_text())["grasps"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise DatasetError(f"{meta_path}: not a grasp_meta file with a 'grasps' list ({e})") from None
-    corners, starts = read_rectangles(ann)
-    n_rect = len(starts)
+    meta_path = img.path("grasp_meta", "json")
+    meta = jv.read_json(meta_path, "grasp_meta file")
+    if not isinstance(meta, dict) or not isinstance(meta.get("grasps"), list):
+        raise DatasetError(f"{meta_path}: not a grasp_meta file with a 'grasps' list")
+    meta = meta["grasps"]
+    rows = text_lines(ann, "rectangle file")
+    corners, starts = read_rectangles(ann, skips)
+    n_rect = len(rows) // 4
     if n_rect != len(meta):
         raise DatasetError(f"{ann}: {n_rect} rectangles but {meta_path} describes {len(meta)}")
-    return corners_to_grasp(corners).astype(np.float64), meta
+    cam = load_scene(require_file(img.path("scene", "json"), "scene file")).camera
+    if cam is None:
+        raise DatasetError(f"{img.path('scene', 'json')}: no 'camera' for this view")
+    index = {rows[4 * k][0]: k for k in range(n_rect)}      # first line of a rectangle -> its record
+    with np.errstate(over="ignore", invalid="ignore"):    # huge corners: judged by grasp_faults
+        grasps = corners_to_grasp(corners).astype(np.float64)
+        faults = grasp_faults(grasps, (cam.height, cam.width))
+    keep, records = [], []
+    for i, (line, fault) in enumerate(zip(starts, faults)):
+        where = f"{ann}:{line}"
+        if fault:
+            if skips is not None:
+                skips.skip(fault, where)
+            continue
+        k = index[line]
+        try:
+            records.append(_checked_label(meta[k], f"{meta_path} grasps[{k}]"))
+        except jv.BadValue as e:
+            if skips is not None:
+                skips.skip(SKIP_LABEL_RECORD, str(e))
+            continue
+        keep.append(i)
+    return grasps[keep].reshape(-1, 5), records
+
+
+def label_world_grasp(record: dict) -> gp.WorldGrasp | None:
+    """The 3D grasp of a (checked) grasp_meta record, or None if it has none."""
+    w = record.get("world")
+    if not w:
+        return None
+    ax = w["axis"]
+    return gp.WorldGrasp(np.asarray(w["centre"], np.float64), math.atan2(ax[1], ax[0]),
+                         float(w["opening"]), float(w["jaw"]))
+
+
+def world_grasp_fault(w: gp.WorldGrasp) -> str:
+    """Why a world grasp cannot be executed ("" when it can): non-finite, opening or jaw
+    not positive, or beyond :data:`sim.json_values.MAX_WORLD_M` of the table's centre."""
+    vals = np.array([*np.ravel(w.pos), w.angle, w.opening, w.jaw], np.float64)
+    if vals.shape != (6,) or not np.isfinite(vals).all():
+        return "world grasp is not finite"
+    if w.opening <= 0 or w.jaw <= 0:
+        return "world grasp opening or jaw is not positive"
+    if np.abs(vals[:3]).max() > jv.MAX_WORLD_M:
+        return f"world grasp more than {jv.MAX_WORLD_M:g} m from the table centre"
+    return ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,21 +300,33 @@ class TrialBuilder:
         self.cfg = cfg
         self.options = options
         self._scenes: dict[Path, Any] = {}
+        self._objects: dict[Path, dict[int, tw.TrialObject]] = {}
+        self._bottom: dict[tuple[Path, int], float] = {}
         self._depth: dict[Path, np.ndarray] = {}
 
     def scene(self, img: ImageRecord):
-        from sim.scene import load_scene
         p = img.path("scene", "json")
         if p not in self._scenes:
             self._scenes[p] = load_scene(require_file(p, "scene file"))
         return self._scenes[p]
+
+    def objects(self, img: ImageRecord) -> dict[int, tw.TrialObject]:
+        """:func:`scene_objects` of the image's scene (cached: many requests share a scene)."""
+        p = img.path("scene", "json")
+        if p not in self._objects:
+            self._objects[p] = scene_objects(self.scene(img))
+        return self._objects[p]
 
     def depth(self, img: ImageRecord) -> np.ndarray:
         p = img.path("depth", "png")
         if p not in self._depth:
             if len(self._depth) > 64:
                 self._depth.clear()
-            self._depth[p] = read_depth_mm(p)
+            depth = read_depth_mm(p)
+            cam = self.scene(img).camera
+            if cam is not None:
+                check_size(depth, (cam.height, cam.width), p, "depth image", img.path("scene", "json"))
+            self._depth[p] = depth
         return self._depth[p]
 
     def world_grasp(self, req: TrialRequest) -> gp.WorldGrasp:
@@ -231,14 +339,17 @@ class TrialBuilder:
                                        table_z=TABLE_Z)
 
     def _world_objects(self, req: TrialRequest) -> tuple[list[tw.TrialObject], str]:
-        objs = scene_objects(self.scene(req.image))
+        objs = self.objects(req.image)
         if req.target not in objs:
             return [], f"instance {req.target} is not in the scene"
         target = objs[req.target]
         others = sorted((o for i, o in objs.items() if i != req.target),
                         key=lambda o: float(np.linalg.norm(np.subtract(o.pos[:2], target.pos[:2]))))
         world = [target] + others[:self.options.clutter]
-        if object_bottom_z(target) > TABLE_Z + SUPPORTED_TOL and len(world) < len(objs):
+        key = (req.image.path("scene", "json"), req.target)
+        if key not in self._bottom:
+            self._bottom[key] = object_bottom_z(target)
+        if self._bottom[key] > TABLE_Z + SUPPORTED_TOL and len(world) < len(objs):
             return [], "target rests on another object (raise --clutter)"
         return world, ""
 
@@ -287,8 +398,9 @@ class TrialBuilder:
                 rec.skipped = why
             else:
                 rec.world = self.world_grasp(req)
-                if not rec.world.valid:
-                    rec.skipped = rec.world.reason
+                why = world_grasp_fault(rec.world) if rec.world.valid else rec.world.reason
+                if why:
+                    rec.skipped = why
                 else:
                     key = (str(req.image.path("scene", "json")), tuple(o.name for o in objs))
                     if key not in worlds:
@@ -304,12 +416,12 @@ class TrialBuilder:
         if not todo:
             return variants, None, records, layout
         index = tw.world_index(variants[0].model, layout)
+        tops = [max(tw.object_top_z(o) for o in v.objects if o is not None and o.category != "parked")
+                for v in variants]
         trials = []
         for r in todo:
-            v = variants[r.variant]
-            top = max(tw.object_top_z(o) for o in v.objects if o is not None and o.category != "parked")
             cmd = tr.GraspCommand(tuple(r.world.pos), r.world.angle, r.world.opening)
-            trials.append((r.variant, tr.make_plan(cmd, TABLE_Z, top, cfg)))
+            trials.append((r.variant, tr.make_plan(cmd, TABLE_Z, tops[r.variant], cfg)))
         batch = tr.build_batch(variants, trials, index)
         return variants, batch, records, layout
 

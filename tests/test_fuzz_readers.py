@@ -405,11 +405,80 @@ def read_database(root: Path) -> Outcome:
                               "parts": sum(len(o.parts) for o in db.objects.values())}, 0)
 
 
+# The synthetic world's trial side (eval.sim_trials --grasps gt): one rendered scene, its
+# labels read, each label turned into a trial twice (through the depth image, and as the
+# label's own 3D grasp) and built into worlds and a trial batch.
+SIM_CFG = dict(scenes=1, seed=3, views=("top",), max_objects=3, width=160, height=120, instances=2,
+               max_grasps_per_object=8)
+SIM_FILES = ("data_split/training_0.txt", "scenes/*/Annotations/*.txt", "scenes/*/grasp_meta/*.json",
+             "scenes/*/scene/*.json", "scenes/*/depth/*.png")
+
+
+def build_sim_trials(tmp: Path) -> Path:
+    from sim import make_dataset as md
+    try:
+        from sim.render import SceneRenderer
+        SceneRenderer(64, 48).close()
+    except Exception as e:  # noqa: BLE001 -- no EGL/OSMesa here
+        pytest.skip(f"no offscreen OpenGL to render the synthetic scene: {e}")
+    cfg = md.DatasetConfig(**SIM_CFG)
+    assert md.scene_plan(cfg, 0)["split"] == "training"
+    md.generate(tmp, cfg, workers=1, progress=False, reference=False)
+    return tmp
+
+
+def _world_problems(pos, angle, opening, jaw, what: str) -> list[str]:
+    vals = np.array([*np.ravel(pos), angle, opening, jaw], np.float64)
+    if vals.shape != (6,) or not np.isfinite(vals).all():
+        return [f"{what}: non-finite world grasp {vals.tolist()}"]
+    if opening <= 0 or jaw <= 0 or np.abs(vals[:3]).max() > 10.0:
+        return [f"{what}: world grasp with opening/jaw <= 0 or beyond 10 m {vals.tolist()}"]
+    return []
+
+
+def read_sim_trials(root: Path) -> Outcome:
+    import argparse
+    from eval.sim_sources import GroundTruthSource
+    from sim import trial_data as td
+    from sim import trials as tr
+    images = td.discover_images(root, "training_0")
+    problems, requests, label_skips = [], [], 0
+    for pose in ("image", "world"):
+        source = GroundTruthSource(argparse.Namespace(gt_pose=pose))
+        requests += source.requests(images, 0, np.random.default_rng(0))
+        skips = getattr(source, "skips", None)          # the labels the reader left out
+        label_skips += skips.total if skips is not None else 0
+    for r in requests:
+        if r.world is not None:
+            problems += _world_problems(r.world.pos, r.world.angle, r.world.opening, r.world.jaw, "label world")
+    variants, batch, records, _ = td.TrialBuilder(tr.default_config()).build(requests)
+    ran = [rec for rec in records if not rec.skipped]
+    for rec in ran:
+        problems += _world_problems(rec.world.pos, rec.world.angle, rec.world.opening, rec.world.jaw,
+                                    f"trial {rec.request.image.key} obj{rec.request.target}")
+    for v in variants:
+        for o in v.objects:
+            if o is None or o.category == "parked":
+                continue
+            vals = np.array([*o.pos, *o.quat] + [x for g in o.geoms for x in (*g.pos, *g.quat)], np.float64)
+            sizes = np.array([x for g in o.geoms for x in g.size], np.float64)
+            if not (np.isfinite(vals).all() and np.isfinite(sizes).all() and (sizes > 0).all()):
+                problems.append(f"world object {o.name}: non-finite pose or non-positive size")
+    if batch is not None:
+        for name, arr in [("qpos", batch.qpos), ("qvel", batch.qvel), ("plan", batch.plan),
+                          *batch.fields.items()]:
+            if np.asarray(arr).dtype.kind == "f" and not np.isfinite(arr).all():
+                problems.append(f"trial batch {name}: non-finite values")
+    return Outcome(problems, {"images": len(images), "labels": len(requests), "trials": len(ran)},
+                   label_skips + len(records) - len(ran))
+
+
 @dataclasses.dataclass(frozen=True)
 class Spec:
     build: Callable[[Path], Path]
     read: Callable[[Path], Outcome]
     optional: tuple[str, ...] = ()      # files (glob, relative to root) the layout lets be absent
+    files: tuple[str, ...] = ()         # the files to mutate (glob, relative to root); () = all
 
 
 READERS = {
@@ -420,9 +489,10 @@ READERS = {
     "umd_i": Spec(build_umd_i, read_umd_i),
     "arc": Spec(build_arc, read_arc, ("test-other-objects-list.txt",)),
     "database": Spec(build_database, read_database),
+    "sim_trials": Spec(build_sim_trials, read_sim_trials, files=SIM_FILES),
 }
 # OCID is fuzzed twice as often: it has the most file kinds.
-WEIGHT = {"ocid+coco": 2}
+WEIGHT = {"ocid+coco": 2, "sim_trials": 2}
 
 
 # ---------------------------------------------------------------------- the fuzz loop
@@ -449,6 +519,8 @@ def fuzz_reader(name: str, tmp: Path, n: int, seed: int = 0) -> Tally:
     # many images still get their few text files mutated often.
     by_kind: dict[str, list[Path]] = {}
     for p in sorted(p for p in root.rglob("*") if p.is_file()):
+        if spec.files and not any(fnmatch.fnmatch(p.relative_to(root).as_posix(), pat) for pat in spec.files):
+            continue
         by_kind.setdefault("text" if p.suffix in (".txt", ".json") else p.suffix, []).append(p)
     kinds = sorted(by_kind)
     tally = Tally()
@@ -510,11 +582,12 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=MUTATIONS_PER_READER, help="mutations per reader (OCID x2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--show", type=int, default=5, help="failures to print per reader")
+    ap.add_argument("--readers", default=",".join(READERS), help="comma-separated subset of: " + ", ".join(READERS))
     args = ap.parse_args(argv)
     total_bad = 0
     print(f"{'reader':11s} {'tried':>5s} {'errors':>6s} {'clean':>5s} {'crash':>5s} {'unhelp':>6s} "
           f"{'lies':>4s} {'s':>5s}")
-    for name in READERS:
+    for name in args.readers.split(","):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             t = fuzz_reader(name, Path(tmp), _n(name, args.n), args.seed)

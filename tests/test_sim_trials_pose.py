@@ -311,3 +311,53 @@ def test_trial_overrides_go_through_the_shared_parser_and_fail_in_one_line(tmp_p
     assert st.main(["--data", str(tmp_path / "absent"), "--out", str(tmp_path), "--backend", "cpu"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "absent" in err[0] and "validation_0.txt" in err[0]
+
+
+def test_a_wrong_label_is_skipped_and_counted_a_wrong_scene_names_file_and_field(dataset, tmp_path):
+    """The trial-side reader's rule (issue 12): a label whose 3D grasp has a zero opening,
+    or whose rectangle is NaN, is left out with its record and counted; a scene file with a
+    negative geom size, a depth image of another size than the camera's, or a grasp_meta
+    file nested 50,000 deep is a DatasetError naming the file (and the field)."""
+    import json
+    import shutil
+
+    import cv2
+    from jaxtog.data.io import DatasetError
+    from jaxtog.data.schema import SkipCounter
+    from sim import trial_data as td
+    from sim import trials as tr
+    root = tmp_path / "d"
+    shutil.copytree(dataset, root)
+    img = [i for i in td.discover_images(root) if i.stem.endswith("_top")][0]
+    grasps, meta = td.read_labels(img)
+    meta_path, ann = img.path("grasp_meta", "json"), img.path("Annotations", "txt")
+    doc = json.loads(meta_path.read_text())
+    doc["grasps"][0]["world"]["opening"] = 0.0
+    meta_path.write_text(json.dumps(doc))
+    lines = ann.read_text().splitlines()
+    lines[4] = "nan 1.0"                                   # the second rectangle's first corner
+    ann.write_text("\n".join(lines) + "\n")
+    skips = SkipCounter()
+    g2, m2 = td.read_labels(img, skips)
+    assert len(g2) == len(m2) == len(grasps) - 2 and skips.total == 2
+    assert m2[0] == meta[2] and np.allclose(g2, grasps[2:])
+    assert any("grasps[0].world.opening" in ex for ex in skips.examples.values())
+    # a world grasp that is not finite never reaches a trial batch
+    inf = td.gp.WorldGrasp(np.array([np.inf, 0.0, 0.0]), 0.0, 0.05, 0.02)
+    bad = td.TrialRequest(img, int(m2[0]["instance_id"]), g2[0], inf)
+    _, batch, records, _ = td.TrialBuilder(tr.default_config()).build([bad])
+    assert batch is None and records[0].skipped == "world grasp is not finite"
+    scene = img.path("scene", "json")
+    doc = json.loads(scene.read_text())
+    doc["objects"][0]["parts"][0]["geoms"][0]["size"][0] = -0.01
+    scene.write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match=re.escape(f"{scene}: objects[0].parts[0].geoms[0].size[0] must be")):
+        td.read_labels(img)
+    shutil.copy(dataset / scene.relative_to(root), scene)
+    depth = img.path("depth", "png")
+    cv2.imwrite(str(depth), np.zeros((100, 120), np.uint16))
+    with pytest.raises(DatasetError, match=re.escape(f"{depth}: depth image is 100x120")):
+        td.TrialBuilder(tr.default_config()).depth(img)
+    meta_path.write_text('{"grasps": ' + "[" * 50000 + "]" * 50000 + "}")
+    with pytest.raises(DatasetError, match=re.escape(f"{meta_path}: grasp_meta file is nested too deeply")):
+        td.read_labels(img)
