@@ -22,8 +22,8 @@ visible pixels, task that applies to the object) is one *presentation* (``--tria
 "max_match_distance": null}``, paths relative to RUN); ``--score-threshold`` overrides
 the segment threshold. The database is the dataset's ``reference/database.json``.
 
-Registered in :data:`eval.sim_sources.GRASP_SOURCES` by one lazy entry there (this
-module does not import :mod:`eval.sim_sources`, so the two form no import cycle).
+Importing this module registers the source in :data:`eval.sim_sources.GRASP_SOURCES`
+(:mod:`eval.sim_trials` imports it).
 """
 from __future__ import annotations
 
@@ -33,15 +33,12 @@ from typing import Sequence
 
 import numpy as np
 
+from eval.sim_sources import GraspSource, rate, register_source
 from jaxtog.data.io import DatasetError, MissingFileError
 from sim import json_values as jv
 from sim import trial_data as td
 
 MODELS = ("segmenter", "matcher", "grasp_detector")
-
-
-def _rate(k: int, n: int) -> str:
-    return f"{k}/{n} ({100.0 * k / n:.1f} %)" if n else f"{k}/0"
 
 
 def run_settings(run: str | Path) -> dict:
@@ -92,9 +89,9 @@ def touched_task_part(row: dict, constraint) -> bool | None:
     return (constraint.affordance in affs) == (constraint.kind == "part")
 
 
-class OSTOGSource:
-    """A grasp source of :mod:`eval.sim_trials` (the :class:`eval.sim_sources.GraspSource`
-    contract: ``requests`` and ``report``)."""
+@register_source("ostog")
+class OSTOGSource(GraspSource):
+    """A grasp source of :mod:`eval.sim_trials`: ``requests`` and ``report`` (module doc)."""
 
     name = "ostog"
     iou_threshold = 0.5
@@ -196,9 +193,9 @@ class OSTOGSource:
                  f"{'task part':>16s}"]
 
         def line(name, d):
-            return (f"  {name:14s} {_rate(d['detected'], d['presentations']):>16s} "
-                    f"{_rate(d['matched'], d['presentations']):>16s} {_rate(d['in_region'], d['matched']):>16s} "
-                    f"{_rate(d['success'], d['trials']):>16s} {_rate(d['task_part'], d['trials']):>16s}")
+            return (f"  {name:14s} {rate(d['detected'], d['presentations']):>16s} "
+                    f"{rate(d['matched'], d['presentations']):>16s} {rate(d['in_region'], d['matched']):>16s} "
+                    f"{rate(d['success'], d['trials']):>16s} {rate(d['task_part'], d['trials']):>16s}")
         for name in sorted(per_obj):
             lines.append(line(name, per_obj[name]))
         lines.append(line("total", tot))

@@ -7,6 +7,8 @@ lines and a JSON summary. ``--grasps NAME`` builds one from :data:`GRASP_SOURCES
 * ``gt`` (:class:`GroundTruthSource`): the ground-truth rectangles; label quality.
 * ``gsmr`` (:class:`GSMRSource`): the top GSMR-CNN detection per (image, target);
   the Table III layout.
+* ``ostog``: OS-TOG's Table VI, in :mod:`eval.sim_source_ostog` (registered when that
+  module is imported, as :mod:`eval.sim_trials` does).
 """
 from __future__ import annotations
 
@@ -43,7 +45,8 @@ class GraspSource:
         raise NotImplementedError
 
 
-def _rate(k: int, n: int) -> str:
+def rate(k: int, n: int) -> str:
+    """``"k/n (p %)"``, or ``"k/0"``."""
     return f"{k}/{n} ({100.0 * k / n:.1f} %)" if n else f"{k}/0"
 
 
@@ -73,7 +76,7 @@ class GroundTruthSource(GraspSource):
         ran = [r for r in rows if not r["skipped"]]
         stable = [r for r in ran if not r["unstable"]]
         ok = sum(r["success"] for r in stable)
-        lines = [f"label quality (ground-truth grasps that lift their object): {_rate(ok, len(stable))}"
+        lines = [f"label quality (ground-truth grasps that lift their object): {rate(ok, len(stable))}"
                  f"   goal >= 95 %",
                  f"  trials {len(rows)}: ran {len(ran)}, unstable worlds {len(ran) - len(stable)} "
                  f"(excluded), skipped {len(rows) - len(ran)}"]
@@ -104,7 +107,7 @@ class GroundTruthSource(GraspSource):
             c[1] += 1
         lines.append(f"  {'category':14s} {'success':>16s}")
         for cat, (k, n) in sorted(by_cat.items(), key=lambda kv: kv[1][0] / max(kv[1][1], 1)):
-            lines.append(f"  {cat:14s} {_rate(k, n):>16s}")
+            lines.append(f"  {cat:14s} {rate(k, n):>16s}")
         summary = {"label_quality": ok / len(stable) if stable else float("nan"), "stable_trials": len(stable),
                    "unstable": len(ran) - len(stable), "skipped": skips, "labels_left_out": dict(self.skips.counts),
                    "failure_modes": modes,
@@ -234,14 +237,10 @@ class GSMRSource(GraspSource):
             c = cats[cat]
             for k in tot:
                 tot[k] += c[k]
-            lines.append(f"  {cat:14s} {_rate(c['detected'], c['trials']):>14s} "
-                         f"{_rate(c['success'], c['detected']):>18s} {c['false_positives']:>10d}")
-        lines.append(f"  {'total':14s} {_rate(tot['detected'], tot['trials']):>14s} "
-                     f"{_rate(tot['success'], tot['detected']):>18s} {tot['false_positives']:>10d}")
+            lines.append(f"  {cat:14s} {rate(c['detected'], c['trials']):>14s} "
+                         f"{rate(c['success'], c['detected']):>18s} {c['false_positives']:>10d}")
+        lines.append(f"  {'total':14s} {rate(tot['detected'], tot['trials']):>14s} "
+                     f"{rate(tot['success'], tot['detected']):>18s} {tot['false_positives']:>10d}")
         if tot["unstable"]:
             lines.append(f"  ({tot['unstable']} detected trials had unstable worlds: counted as not successful)")
         return "\n".join(lines), {"per_category": cats, "total": tot}
-
-
-# OS-TOG (Table VI) lives in eval.sim_source_ostog; a lazy entry, so the two modules form no import cycle.
-GRASP_SOURCES["ostog"] = lambda args: __import__("eval.sim_source_ostog", fromlist=["_"]).OSTOGSource(args)

@@ -46,6 +46,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from eval import sim_source_ostog  # noqa: F401 -- registers --grasps ostog
 from eval.sim_sources import GRASP_SOURCES, GroundTruthSource
 from jaxtog.configs import ConfigError, override_dataclass
 from jaxtog.data.io import DatasetError

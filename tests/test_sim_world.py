@@ -89,11 +89,13 @@ def test_height_map_and_normals():
     np.testing.assert_allclose(n, [[1, 0, 0], [0, 1, 0], [1, 0, 0]], atol=1e-6)
 
 
-def _lying(name, seed, yaw=0.3):
+def _on_table(name, seed, yaw=0.3, xy=(0.0, 0.0)):
+    """Object ``name`` in its model pose turned by ``yaw``, resting on z = 0 at ``xy``:
+    (model, world geoms, part index per geom)."""
     obj = make_object(name, seed)
     q = axis_angle_quat([0, 0, 1], yaw)
     lo, _ = aabb(obj.geom_array().transformed(np.zeros(3), q))
-    ga = obj.geom_array().transformed([0, 0, -lo[2]], q)
+    ga = obj.geom_array().transformed([xy[0], xy[1], -lo[2]], q)
     part = np.array([i for i, p in enumerate(obj.parts) for _ in p.geoms])
     return obj, ga, part
 
@@ -101,7 +103,7 @@ def _lying(name, seed, yaw=0.3):
 @pytest.mark.parametrize("name", ["hammer", "mug", "fruit", "scissors", "tape_roll", "can"])
 def test_object_grasps_are_antipodal_and_fit_the_gripper(name):
     p = GripperParams()
-    obj, ga, part = _lying(name, 4)
+    obj, ga, part = _on_table(name, 4)
     g = object_grasps(ga, part, 1, np.random.default_rng(0), p)
     assert len(g) >= 5, f"{name}: only {len(g)} grasps"
     assert np.all(g.opening <= p.max_opening + 1e-9)
@@ -256,15 +258,6 @@ def test_metadata_rounding_equals_python_round():
     assert [repr(a) for (a,) in got] == [repr(b) for (b,) in want]
 
 
-def _upright(name, seed, yaw=0.3):
-    obj = make_object(name, seed)
-    q = axis_angle_quat([0, 0, 1], yaw)
-    lo, _ = aabb(obj.geom_array().transformed(np.zeros(3), q))
-    ga = obj.geom_array().transformed([0.1, -0.05, -lo[2]], q)
-    part = np.array([i for i, p in enumerate(obj.parts) for _ in p.geoms])
-    return obj, ga, part
-
-
 def test_thin_plates_edge_on_get_no_grasps_but_thick_bars_do():
     # Issue 5: 3 mm blades squeezed edge-on slip out of the pads in simulated trials.
     def bar(half_z):
@@ -280,7 +273,7 @@ def test_chord_grasps_on_round_containers_stay_near_the_axis(name):
     p = GripperParams()
     n_body = 0
     for seed in range(3):
-        obj, ga, part = _upright(name, seed)
+        obj, ga, part = _on_table(name, seed, xy=(0.1, -0.05))
         g = object_grasps(ga, part, 1, np.random.default_rng(seed), p)
         body = g.part == 0                          # the round body (not a mug's handle)
         rel = np.array([0.1, -0.05]) - g.centre[body, :2]
