@@ -30,7 +30,6 @@ Prints every evaluation and the chosen settings as the dict to paste into
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -50,11 +49,13 @@ from jaxtog.models.crf import CRFParams
 from jaxtog.models.extractors import make_extractor
 
 # Knob -> values to try (the first is the untuned value). "config.X": AffCorrsConfig,
-# "extractor.X": ClassicalConfig. CRF "weak": the lighter kernels of the old UMD_i preset.
+# "extractor.X": ClassicalConfig. The values are generic multiples of the untuned ones
+# (none was taken from the earlier UMD_i-tuned preset); a float for "config.crf" scales
+# both CRF compatibilities (AffCorrs' 40 and 25), None drops the CRF.
 SEARCH: dict[str, tuple] = {
     "config.contrast": (False, True),
     "config.unary_bg": (0.0625, 0.03, 0.0, 0.12),
-    "config.crf": ("affcorrs", "weak", None),
+    "config.crf": (1.0, 0.25, 0.1, None),
     "config.k_target": (80, 40),
     "config.k_target_bg": (80, 20),
     "extractor.coord_weight": (1.0, 0.5, 0.25, 0.0, 2.0),
@@ -62,8 +63,6 @@ SEARCH: dict[str, tuple] = {
     "extractor.hog_weight": (0.5, 0.25, 1.0),
     "extractor.shape_weight": (0.5, 0.0, 1.0),
 }
-WEAK_CRF = CRFParams(gauss_sxy=1.5, gauss_compat=3.0, bilateral_sxy=6.0, bilateral_srgb=8.0,
-                     bilateral_compat=5.0, dilation=2)
 
 
 def synthetic_crops(root: str | Path, margin: float = 1.3, min_area: int = 400,
@@ -71,7 +70,7 @@ def synthetic_crops(root: str | Path, margin: float = 1.3, min_area: int = 400,
     """Object crops of a ``sim.make_dataset`` folder (module doc) and the skip counts.
 
     Each crop is a :class:`Sample` with one instance; ``meta["instance"]`` is
-    ``(category, instance seed)``.
+    ``(category, instance seed)``, ``meta["window"]`` ``(top, left, side)`` in its image.
     """
     reader = OCIDGrasp(root, None)
     crops: list[Sample] = []
@@ -119,7 +118,8 @@ def synthetic_crops(root: str | Path, margin: float = 1.3, min_area: int = 400,
                 category_ids=s.category_ids[n:n + 1], category_names=[cat],
                 grasps=np.zeros((1, 0, 5), np.float32), grasp_valid=np.zeros((1, 0), bool),
                 masks=obj[None], affordance_masks=aff,
-                meta={"name": f"{cat}@{stem}#{iid}", "instance": (cat, seeds.get(iid, -1))}))
+                meta={"name": f"{cat}@{stem}#{iid}", "instance": (cat, seeds.get(iid, -1)),
+                      "image": str(paths["rgb"]), "window": (top, left, side)}))
     return crops, skipped
 
 
@@ -154,7 +154,7 @@ def tuning_pairs(crops: list[Sample], max_pairs: int, seed: int = 0) -> tuple[di
     return subsample(pairs, max_pairs, seed), {"same_instance_dropped": same, "empty_parts": counts}
 
 
-def setting_objects(setting: dict, size_hint: int = 128):
+def setting_objects(setting: dict):
     """``{"config.X": v, "extractor.X": v}`` -> (AffCorrsConfig overrides as ``--set``
     items, extractor kwargs)."""
     sets, ext = [], {}
@@ -165,8 +165,10 @@ def setting_objects(setting: dict, size_hint: int = 128):
         elif name == "crf":
             if value is None:
                 sets.append("crf=None")
-            elif value == "weak":
-                sets += [f"crf.{f.name}={getattr(WEAK_CRF, f.name)!r}" for f in dataclasses.fields(CRFParams)]
+            else:
+                base = CRFParams()
+                sets += [f"crf.gauss_compat={base.gauss_compat * value!r}",
+                         f"crf.bilateral_compat={base.bilateral_compat * value!r}"]
         else:
             sets.append(f"{name}={value!r}")
     return sets, ext
@@ -216,14 +218,10 @@ def coordinate_descent(crops, pairs, protocol: str, search: dict = SEARCH, min_g
 
 
 def preset_dict(setting: dict) -> dict:
-    """The chosen setting in ``eval.umd_i.SYNTHETIC_TUNED`` form."""
+    """The chosen setting in ``eval.umd_i.SYNTHETIC_TUNED`` form: ``--set`` items for the
+    AffCorrsConfig and the extractor's keyword arguments."""
     sets, ext = setting_objects(setting)
-    cfg = {}
-    for key, value in setting.items():
-        group, name = key.split(".", 1)
-        if group == "config":
-            cfg[name] = WEAK_CRF if value == "weak" else value
-    return {"classical": {"config": cfg, "extractor": ext}}
+    return {"classical": {"set": sets, "extractor": ext}}
 
 
 def main(argv: list[str] | None = None) -> int:

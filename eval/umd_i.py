@@ -81,8 +81,9 @@ TUNED_ON_UMD_I = {
 }
 
 # Tuned on synthetic reference/target crops only (eval.tune_affcorrs; the command and data
-# are in its docstring): AffCorrsConfig fields, and the classical extractor's arguments.
-SYNTHETIC_TUNED = {"classical": {"config": {}, "extractor": {}}}
+# are in its docstring): --set items on the affcorrs preset, and the classical extractor's
+# keyword arguments.
+SYNTHETIC_TUNED = {"classical": {"set": [], "extractor": {}}}
 
 PRESETS = ("affcorrs", "synthetic_tuned", "tuned")
 
@@ -122,7 +123,7 @@ def build_config(extractor: str, preset: str, size: int, overrides: list[str] = 
     elif preset == "synthetic_tuned":
         if extractor not in SYNTHETIC_TUNED:
             raise ValueError(f"preset synthetic_tuned has no settings for extractor {extractor!r}")
-        kw.update(SYNTHETIC_TUNED[extractor]["config"])
+        overrides = list(SYNTHETIC_TUNED[extractor]["set"]) + list(overrides)
     config = ac.AffCorrsConfig(**kw)
     crf_items = [o for o in overrides if o.strip().startswith("crf.")]
     if crf_items and any(parse_override(o) == (("crf",), None) for o in overrides):

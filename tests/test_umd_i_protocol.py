@@ -244,3 +244,48 @@ def test_main_with_a_fake_segmenter_and_its_errors(tmp_path, monkeypatch, capsys
     assert "segmenter | classical" in res["rows"]
     printed = capsys.readouterr().out
     assert "2 reference-empty, 2 target-empty" in printed and "targets with an empty foreground: 0" in printed
+
+
+# ----------------------------------------------------------------------------- synthetic tuning data
+
+def test_synthetic_crops_and_tuning_pairs(tmp_path):
+    """eval.tune_affcorrs' crops of a rendered dataset: parts are the affordance image's
+    bits on the object, crops are square, and no pair shows one physical instance twice
+    (the two views of a scene hold the same objects)."""
+    from eval import tune_affcorrs as tune
+    from jaxtog.data.io import read_label_image
+    from jaxtog.data.ocid import OCIDGrasp
+    from sim.make_dataset import DatasetConfig, generate
+    try:
+        generate(tmp_path, DatasetConfig(scenes=2, seed=1, width=320, height=240), workers=1,
+                 progress=False, reference=False)
+    except Exception as e:  # noqa: BLE001 -- no GL context here
+        pytest.skip(f"cannot render a scene on this machine: {e}")
+    crops, skipped = tune.synthetic_crops(tmp_path, min_area=100)
+    assert crops and sum(skipped.values()) >= 0
+    for c in crops:
+        h, w = c.image.shape[:2]
+        assert h == w and c.masks.shape == (1, h, w) and c.masks[0].any()
+        assert not (c.affordance_masks & ~c.masks[0]).any()
+        assert not c.affordance_masks[len(UMD_AFFORDANCES):].any()
+    # One crop against its scene: its part masks are the bits in the crop's window.
+    reader = OCIDGrasp(tmp_path, None)
+    name = crops[0].meta["name"]                                 # "<category>@<stem>#<instance>"
+    stem, iid = name.split("@")[1].split("#")
+    idx = next(i for i in range(len(reader)) if reader.paths(i)["rgb"].stem == stem)
+    s, p = reader[idx], reader.paths(idx)
+    inst = s.masks[list(s.meta["instance_ids"]).index(int(iid))]
+    bits = read_label_image(p["sequence"] / "affordance" / p["rgb"].name)
+    y, x, side = crops[0].meta["window"]
+    win = (slice(y, y + side), slice(x, x + side))
+    np.testing.assert_array_equal(crops[0].image, s.image[win])
+    np.testing.assert_array_equal(crops[0].masks[0], inst[win])
+    for k in range(len(UMD_AFFORDANCES)):
+        np.testing.assert_array_equal(crops[0].affordance_masks[k], ((bits[win] >> k) & 1 > 0) & inst[win])
+    pairs, counts = tune.tuning_pairs(crops, max_pairs=50)
+    keys = [c.meta["instance"] for c in crops]
+    assert counts["same_instance_dropped"] > 0
+    assert all(keys[i] != keys[j] for per in pairs.values() for lst in per.values() for i, j in lst)
+    assert tune.main(["--data", str(tmp_path / "UMD_i")]) == 2                     # never a test set
+    assert tune.setting_objects({"config.crf": 0.25, "extractor.coord_weight": 0.5, "config.k_target": 40}) == (
+        ["crf.gauss_compat=10.0", "crf.bilateral_compat=6.25", "k_target=40"], {"coord_weight": 0.5})
