@@ -27,7 +27,6 @@ adding one entry: nothing is trained on the database.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
@@ -205,17 +204,12 @@ def _load_task(entry: Any, where: str) -> Task:
 
 
 def _read_json(path: Path) -> Any:
-    data = io.read_bytes(path, "database JSON")
     try:
-        return json.loads(data.decode("utf-8"))
-    except json.JSONDecodeError as e:
-        raise DatabaseError(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
-    except UnicodeDecodeError as e:
-        raise DatabaseError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason})") from None
-    except RecursionError:
-        raise DatabaseError(f"{path}: JSON nested too deeply to be a database") from None
-    except ValueError as e:                      # e.g. an integer of more than 4300 digits
-        raise DatabaseError(f"{path}: invalid JSON ({e})") from None
+        return io.read_json(path, "database JSON")
+    except io.MissingFileError:
+        raise
+    except io.DatasetError as e:                 # the same message, as this module's error
+        raise DatabaseError(str(e)) from None
 
 
 def database_from_dict(data: Any, base_dir: str | Path, source: str = "<database>") -> Database:

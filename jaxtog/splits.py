@@ -30,12 +30,11 @@ API:
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Sequence
 
 from jaxtog.configs import ConfigError
-from jaxtog.data.io import DatasetError
+from jaxtog.data.io import DatasetError, read_json
 from jaxtog.data.ocid import GSMR_IGNORED_CLASSES, OCID_CLASSES, object_wise_split
 
 ROLES = ("training", "validation")
@@ -95,10 +94,7 @@ def read_objectwise_categories(root: str | Path) -> ObjectwiseCategories | None:
     path = Path(root) / "data_split" / OBJECTWISE_FILE
     if not path.is_file():
         return None
-    try:
-        data = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    data = read_json(path)
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: expected a JSON object, got {type(data).__name__}")
 

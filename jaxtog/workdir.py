@@ -12,7 +12,7 @@ The one place that reads and writes a workdir; :mod:`train.loop` writes it,
 API:
 
 Errors name the file: FileNotFoundError when it is missing, :class:`WorkdirError` (a
-ValueError) when it cannot be used.
+ValueError) when it cannot be used (JSON is read by :func:`jaxtog.data.io.read_json`).
 
 * :func:`read_config` ``(workdir) -> dict``.
 * :func:`write_config` ``(workdir, config) -> Path``: atomic (a kill leaves the old file or
@@ -41,6 +41,7 @@ ValueError) when it cannot be used.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import sys
@@ -49,6 +50,8 @@ from typing import Any, Callable, Mapping
 
 import jax
 import jax.numpy as jnp
+
+from jaxtog.data import io
 
 CONFIG_NAME = "config.json"
 CHECKPOINT_DIR = "checkpoints"
@@ -76,20 +79,27 @@ def read_config(workdir: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (is {workdir} a training workdir?)")
     try:
-        config = json.loads(path.read_text())
-    except UnicodeDecodeError as e:
-        raise WorkdirError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    except json.JSONDecodeError as e:
-        raise WorkdirError(f"{path}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+        config = io.read_json(path)
+    except io.DatasetError as e:                 # the same message, as a workdir error
+        raise WorkdirError(str(e)) from None
     if not isinstance(config, dict):
         raise WorkdirError(f"{path}: expected a JSON object, got {type(config).__name__}")
     return config
 
 
 def write_config(workdir: str | Path, config: Mapping[str, Any]) -> Path:
-    """Write ``config`` as ``WORKDIR/config.json`` atomically (temporary file + rename)."""
+    """Write ``config`` as ``WORKDIR/config.json`` atomically (temporary file + rename).
+
+    A NaN or infinite value is refused (WorkdirError naming the key): JSON cannot hold it,
+    and :func:`read_config` would reject the file on resume.
+    """
     path = config_path(workdir)
-    text = json.dumps(config, indent=2, sort_keys=True, default=str)
+    try:
+        text = json.dumps(config, indent=2, sort_keys=True, default=str, allow_nan=False)
+    except ValueError:
+        keys = [k for k, v in _flat(config).items() if isinstance(v, float) and not math.isfinite(v)]
+        raise WorkdirError(f"{path}: cannot store the non-finite value of {', '.join(keys) or 'a list item'} "
+                           "(JSON has no NaN or inf)") from None
     tmp = path.with_name(f".{CONFIG_NAME}.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
@@ -254,8 +264,8 @@ def _rows(path: Path) -> tuple[list[dict], int]:
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
+            row = json.loads(line)               # NaN allowed: a diverged run logs loss NaN
+        except (ValueError, RecursionError):     # torn line; a 5000-digit int or deep nesting
             bad += 1
             continue
         if isinstance(row, dict) and isinstance(row.get("step"), int):

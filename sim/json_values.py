@@ -1,8 +1,9 @@
 """Reading the JSON files of a synthetic dataset, and checking the values they hold.
 
-:func:`read_json` is the one way ``sim`` (and the tools on top of it) opens a JSON file:
-a file that is missing, unreadable, not UTF-8, not JSON (``NaN`` / ``Infinity`` literals
-included), nested too deeply or holding an integer of thousands of digits raises a
+:func:`read_json` (re-exported from :func:`jaxtog.data.io.read_json`, the library's one
+JSON file reader) is the way ``sim`` (and the tools on top of it) opens a JSON file: a
+file that is missing, unreadable, not UTF-8, not JSON (``NaN`` / ``Infinity`` literals
+included), nested too deeply or holding an absurdly long integer raises a
 :class:`jaxtog.data.io.DatasetError` naming it. The checkers below (:func:`number`,
 :func:`numbers`, :func:`integer`, :func:`text`, :func:`field`) raise :class:`BadValue`
 (a DatasetError too) naming the field; callers add the file (a whole file that is
@@ -10,12 +11,10 @@ wrong) or skip and count the record (one record that is wrong).
 """
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 from typing import Any, Sequence
 
-from jaxtog.data.io import DatasetError, read_bytes
+from jaxtog.data.io import DatasetError, read_json  # noqa: F401 -- re-exported (sim's JSON reader)
 
 # No coordinate or size of the synthetic world (a 2.4 m table) comes near this: a value
 # beyond it is corrupt, not a scene.
@@ -24,25 +23,6 @@ MAX_WORLD_M = 10.0
 
 class BadValue(DatasetError):
     """A JSON value of the wrong type or range; the message names the field."""
-
-
-def _no_constant(name: str):
-    raise ValueError(f"{name} is not a JSON number")
-
-
-def read_json(path: str | Path, what: str = "JSON file") -> Any:
-    """The parsed JSON of ``path``; every way it cannot be read is a DatasetError naming it."""
-    data = read_bytes(path, what)
-    try:
-        return json.loads(data.decode("utf-8"), parse_constant=_no_constant)
-    except UnicodeDecodeError as e:
-        raise DatasetError(f"{path}: {what} is not UTF-8 text (byte {e.start}: {e.reason})") from None
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}:{e.lineno}: {what} is not valid JSON ({e.msg})") from None
-    except RecursionError:
-        raise DatasetError(f"{path}: {what} is nested too deeply") from None
-    except ValueError as e:              # NaN/Infinity literals, integers of > 4300 digits
-        raise DatasetError(f"{path}: {what} is not valid JSON ({e})") from None
 
 
 def _show(v: Any) -> str:

@@ -169,20 +169,25 @@ def test_missing_and_invalid_json_file(tmp_path):
         load_database(tmp_path / "none.json")
     bad = tmp_path / "bad.json"
     bad.write_text('{"objects": [],\n "tasks": [,]}')
-    with pytest.raises(DatabaseError, match=r"bad\.json:2: invalid JSON"):
+    with pytest.raises(DatabaseError, match=r"bad\.json: database JSON is not valid JSON "
+                                            r"\(Expecting value at line 2 column 12\)"):
         load_database(bad)
 
 
 def test_deep_nesting_huge_ints_and_empty_parts_are_database_errors(tmp_path):
     path = _build(tmp_path)
     path.write_text('{"objects": ' + "[" * 100_000 + "]" * 100_000 + ', "tasks": []}')
-    with pytest.raises(DatabaseError, match=r"database\.json: JSON nested too deeply"):   # was a RecursionError
+    with pytest.raises(DatabaseError, match=r"database\.json: database JSON is nested too deeply"):   # was a RecursionError
         load_database(path)
     path.write_text('{"objects": [], "tasks": [], "n": ' + "9" * 5000 + "}")
-    with pytest.raises(DatabaseError, match=r"database\.json: invalid JSON"):
+    with pytest.raises(DatabaseError, match=r"database\.json: database JSON is not valid JSON \(an integer of 5000 digits"):
         load_database(path)
+    for number in ("NaN", "-Infinity", "1e999"):         # json.loads would give a non-finite float
+        path.write_text('{"objects": [], "tasks": [], "n": ' + number + "}")
+        with pytest.raises(DatabaseError, match=r"database\.json: database JSON is not valid JSON"):
+            load_database(path)
     path.write_bytes(b'{"objects": [], "tasks": [{"name": "caf\xe9", "constraints": ""}]}')
-    with pytest.raises(DatabaseError, match=r"database\.json: not UTF-8"):
+    with pytest.raises(DatabaseError, match=r"database\.json: database JSON is not UTF-8"):
         load_database(path)
     path = _build(tmp_path / "b", _set(["objects", 0, "img_path"], "x" * 300 + ".png"))
     with pytest.raises(DatabaseError, match=r"objects\[0\] 'hammer'\.img_path: file not found"):

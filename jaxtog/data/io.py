@@ -14,10 +14,11 @@ and is counted per pixel (:func:`clean_depth`).
 """
 from __future__ import annotations
 
+import json
 import math
 import re
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -38,6 +39,12 @@ class MissingFileError(DatasetError, FileNotFoundError):
 MAX_DEPTH_M = 1000.0
 SKIP_BAD_DEPTH = "depth pixel NaN/inf/negative/over 1 km, set to 0 (no reading)"
 _INT = re.compile(r"-?[0-9]{1,18}")
+# No value of any file here needs more digits; int() of a longer one is slow (CPython
+# refuses beyond 4300 digits anyway, with advice meant for programmers, not users).
+MAX_JSON_INT_DIGITS = 100
+# A "\udXXX" escape in JSON text: json.loads turns an unpaired one into a lone surrogate,
+# a str that cannot be printed or used as a path (UnicodeEncodeError far from the file).
+_SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F]")
 
 
 def _exists(path: Path, test, what: str) -> bool:
@@ -83,6 +90,76 @@ def text_lines(path: str | Path, what: str = "text file") -> list[tuple[int, str
     except UnicodeDecodeError as e:
         raise DatasetError(f"{path}: {what} is not UTF-8 text (byte {e.start}: {e.reason})") from None
     return [(i, line.strip()) for i, line in enumerate(text.splitlines(), start=1) if line.strip()]
+
+
+def _json_int(token: str) -> int:
+    digits = len(token) - token.startswith("-")
+    if digits > MAX_JSON_INT_DIGITS:
+        raise ValueError(f"an integer of {digits} digits")
+    return int(token)
+
+
+def _json_float(token: str) -> float:
+    value = float(token)
+    if not math.isfinite(value):                 # 1e999: valid JSON, but not a double
+        raise ValueError(f"number {token[:20]!r} overflows a 64-bit float")
+    return value
+
+
+def _json_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _has_lone_surrogate(value: Any) -> bool:
+    stack = [value]
+    while stack:                                 # iterative: the value may be deep
+        v = stack.pop()
+        if isinstance(v, str):
+            try:
+                v.encode("utf-8")
+            except UnicodeEncodeError:
+                return True
+        elif isinstance(v, dict):
+            stack.extend(v)
+            stack.extend(v.values())
+        elif isinstance(v, list):
+            stack.extend(v)
+    return False
+
+
+def read_json(path: str | Path, what: str | None = None) -> Any:
+    """The parsed JSON of ``path``; every way it cannot be used raises :class:`DatasetError` naming it.
+
+    The one way the library and ``sim`` open a JSON file. Each of these is a one-line
+    error, e.g. ``"PATH: WHAT is not valid JSON (Expecting value at line 3 column 5)"``:
+    missing or unreadable; not UTF-8 (a byte-order mark is fine); not JSON; nested too
+    deeply for the parser (a RecursionError otherwise); an integer of more than
+    :data:`MAX_JSON_INT_DIGITS` digits; a ``NaN`` / ``Infinity`` literal or a number that
+    overflows a double (``json.loads`` returns a non-finite float for both); a string
+    with an unpaired surrogate escape (``"\\ud800"``: a str that cannot be printed or
+    used as a path). ``what`` says what the file is ("scene JSON"); None when its name
+    says it (``config.json``).
+    """
+    path = Path(path)
+    data = read_bytes(path, what or "JSON file")
+    subject = f"{what} is " if what else ""
+    try:
+        text = data.decode("utf-8-sig")          # a byte-order mark is UTF-8 too
+        value = json.loads(text, parse_int=_json_int, parse_float=_json_float,
+                           parse_constant=_json_constant)
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: {subject}not UTF-8 text (byte {e.start}: {e.reason})") from None
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: {subject}not valid JSON ({e.msg} at line {e.lineno} "
+                           f"column {e.colno})") from None
+    except RecursionError:
+        raise DatasetError(f"{path}: {subject}nested too deeply to parse") from None
+    except ValueError as e:                      # raised by the three hooks above
+        raise DatasetError(f"{path}: {subject}not valid JSON ({e})") from None
+    if _SURROGATE_ESCAPE.search(text) and _has_lone_surrogate(value):
+        raise DatasetError(f"{path}: {subject}not valid JSON (a string holds an unpaired "
+                           "\\uD800-\\uDFFF escape)")
+    return value
 
 
 def parse_int(token: str) -> int | None:

@@ -1,0 +1,110 @@
+"""jaxtog.data.io.read_json, and the library readers built on it."""
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import pytest
+
+from jaxtog import splits
+from jaxtog import workdir as workdirs
+from jaxtog.data import io
+
+DEEP = "[" * 50_000 + "]" * 50_000
+
+
+# --------------------------------------------------------------------------- read_json
+def test_read_json_parses_plain_json(tmp_path):
+    path = tmp_path / "a.json"
+    value = {"n": [1, -2, 3.5, 1e-300], "s": "caf\u00e9 \U0001F600", "b": [True, None], "big": 10 ** 99}
+    path.write_text(json.dumps(value))
+    assert io.read_json(path, "scene JSON") == value
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(value).encode())          # a UTF-8 byte-order mark
+    assert io.read_json(path) == value
+    path.write_text('["\\ud83d\\ude00", "\\\\ud800"]')       # a surrogate *pair*; an escaped backslash
+    assert io.read_json(path) == ["\U0001F600", "\\ud800"]
+
+
+@pytest.mark.parametrize("content, problem", [
+    (b'{"a": 1,', "not valid JSON (Expecting property name enclosed in double quotes at line 1 column 9)"),
+    (b'{"a":\n [1, 2,]}', "not valid JSON (Expecting value at line 2 column 8)"),
+    (b"", "not valid JSON (Expecting value at line 1 column 1)"),
+    (b'{"a": "\xff"}', "not UTF-8 text (byte 7: invalid start byte)"),
+    ('{"a": "x"}'.encode("utf-16"), "not UTF-8 text (byte 0: invalid start byte)"),
+    (DEEP.encode(), "nested too deeply to parse"),
+    (b'{"a": ' + b"9" * 5000 + b"}", "not valid JSON (an integer of 5000 digits)"),
+    (b'{"a": -' + b"9" * 101 + b"}", "not valid JSON (an integer of 101 digits)"),
+    (b'{"a": NaN}', "not valid JSON (NaN is not a JSON number)"),
+    (b'[-Infinity]', "not valid JSON (-Infinity is not a JSON number)"),
+    (b'[1e999]', "not valid JSON (number '1e999' overflows a 64-bit float)"),
+    (b'{"a": "\\ud800.png"}', "not valid JSON (a string holds an unpaired \\uD800-\\uDFFF escape)"),
+    (b'{"\\udfff": 1}', "not valid JSON (a string holds an unpaired \\uD800-\\uDFFF escape)"),
+])
+def test_read_json_errors_name_the_file_and_the_problem(tmp_path, content, problem):
+    path = tmp_path / "bad.json"
+    path.write_bytes(content)
+    with pytest.raises(io.DatasetError) as err:
+        io.read_json(path, "scene JSON")
+    assert str(err.value) == f"{path}: scene JSON is {problem}"
+    with pytest.raises(io.DatasetError) as err:             # no role: the file name says it
+        io.read_json(path)
+    assert str(err.value) == f"{path}: {problem}"
+
+
+def test_read_json_missing_or_unreadable(tmp_path):
+    with pytest.raises(io.MissingFileError, match=re.escape(f"{tmp_path / 'none.json'}: missing scene JSON")):
+        io.read_json(tmp_path / "none.json", "scene JSON")
+    with pytest.raises(io.MissingFileError, match="missing JSON file"):
+        io.read_json(tmp_path)                               # a folder is not a file
+
+
+def test_sim_reads_json_with_the_library_reader():
+    from sim import json_values
+    assert json_values.read_json is io.read_json           # the logic exists once
+
+
+# --------------------------------------------------------------------------- its callers
+def test_workdir_config_json(tmp_path):
+    path = workdirs.write_config(tmp_path, {"optim": {"lr": 0.5}, "model": {"n": 3}})
+    assert workdirs.read_config(tmp_path) == {"optim": {"lr": 0.5}, "model": {"n": 3}}
+    for content, problem in ((DEEP, "nested too deeply to parse"),
+                             ('{"optim": {"lr": NaN}}', "not valid JSON (NaN is not a JSON number)"),
+                             (b'{"a": "\xfe"}', "not UTF-8 text (byte 7: invalid start byte)")):
+        path.write_bytes(content if isinstance(content, bytes) else content.encode())
+        with pytest.raises(workdirs.WorkdirError) as err:   # the CLIs catch WorkdirError
+            workdirs.read_config(tmp_path)
+        assert str(err.value) == f"{path}: {problem}"
+    # A non-finite value is refused when written: the file could not be read back on resume.
+    with pytest.raises(workdirs.WorkdirError, match=re.escape(f"{path}: cannot store the non-finite "
+                                                               "value of optim.clip")):
+        workdirs.write_config(tmp_path, {"optim": {"clip": math.inf, "lr": 0.5}})
+    with pytest.raises(workdirs.WorkdirError, match="non-finite value of a list item"):
+        workdirs.write_config(tmp_path, {"optim": {"betas": [0.9, math.nan]}})
+    assert path.read_bytes() == b'{"a": "\xfe"}'           # the old file is left as it was
+
+
+def test_workdir_metrics_skip_torn_and_absurd_lines(tmp_path):
+    (tmp_path / "metrics.jsonl").write_text(
+        '{"step": 1, "loss": NaN}\n'                        # a diverged run logs NaN: kept
+        '{"step": 2, "n": ' + "9" * 5000 + "}\n"            # ValueError inside json.loads
+        + DEEP + "\n"                                        # RecursionError
+        '{"step": 3, "lo\n'                                  # torn by a kill
+        '{"step": 4, "loss": 0.5}\n')
+    rows = workdirs.read_metrics(tmp_path)
+    assert [r["step"] for r in rows] == [1, 4] and math.isnan(rows[0]["loss"])
+    assert workdirs.truncate_metrics(tmp_path, 1) == 4      # step 4 and the three bad lines
+    assert [r["step"] for r in workdirs.read_metrics(tmp_path)] == [1]
+
+
+def test_objectwise_categories_json(tmp_path):
+    path = tmp_path / "data_split" / splits.OBJECTWISE_FILE
+    path.parent.mkdir()
+    path.write_text(json.dumps({"held_out_ids": [3, 1]}))
+    assert splits.read_objectwise_categories(tmp_path).held_out_ids == (1, 3)
+    path.write_text('{"held_out_ids": [1e999]}')
+    with pytest.raises(io.DatasetError, match=re.escape(f"{path}: not valid JSON (number '1e999' overflows")):
+        splits.read_objectwise_categories(tmp_path)
+    path.write_text('{"held_out": ' + DEEP + "}")
+    with pytest.raises(io.DatasetError, match=re.escape(f"{path}: nested too deeply to parse")):
+        splits.read_objectwise_categories(tmp_path)
