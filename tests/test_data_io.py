@@ -1,4 +1,4 @@
-"""jaxtog.data.io.read_json, and the library readers built on it."""
+"""jaxtog.data.io's JSON and number readers, and the library readers built on read_json."""
 from __future__ import annotations
 
 import json
@@ -108,3 +108,26 @@ def test_objectwise_categories_json(tmp_path):
     path.write_text('{"held_out": ' + DEEP + "}")
     with pytest.raises(io.DatasetError, match=re.escape(f"{path}: nested too deeply to parse")):
         splits.read_objectwise_categories(tmp_path)
+
+
+# --------------------------------------------------------------------------- numbers
+@pytest.mark.parametrize("token, value", [
+    ("1", 1.0), ("-1.5", -1.5), ("+2e-3", 0.002), (".5", 0.5), ("7.", 7.0), ("1E3", 1000.0),
+    ("nan", math.nan), ("-inf", -math.inf), ("Infinity", math.inf),
+    # float() takes all of these; none is an ASCII decimal number
+    ("\u0663", None), ("\uff13", None), ("1_000", None), ("\u00b2", None), ("\u0661.\u0665", None),
+    ("e5", None), (".", None), ("-", None), ("0x10", None), ("1e", None), ("", None),
+])
+def test_parse_float_is_ascii_only(token, value):
+    got = io.parse_float(token)
+    assert got == value or (value is not None and math.isnan(value) and math.isnan(got))
+
+
+def test_number_lines_rejects_non_ascii_digits(tmp_path):
+    path = tmp_path / "grasps.txt"
+    path.write_text("1 2.5\n\n-3e1 nan\n")
+    assert [(n, v[0]) for n, v in io.number_lines(path, columns=2)] == [(1, 1.0), (3, -30.0)]
+    for line in ("1 \u0663", "\uff11 2", "1_0 2"):             # Arabic-Indic 3, full-width 1, 1_0
+        path.write_text(f"1 2\n{line}\n", encoding="utf-8")
+        with pytest.raises(io.DatasetError, match=re.escape(f"{path}:2: non-numeric field in {line!r}")):
+            list(io.number_lines(path, columns=2))

@@ -39,6 +39,10 @@ class MissingFileError(DatasetError, FileNotFoundError):
 MAX_DEPTH_M = 1000.0
 SKIP_BAD_DEPTH = "depth pixel NaN/inf/negative/over 1 km, set to 0 (no reading)"
 _INT = re.compile(r"-?[0-9]{1,18}")
+# An ASCII decimal number (parse_float); nan/inf are spelled out so that callers can count
+# and skip them.
+_FLOAT = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|nan|inf|infinity)",
+                    re.IGNORECASE)
 # No value of any file here needs more digits; int() of a longer one is slow (CPython
 # refuses beyond 4300 digits anyway, with advice meant for programmers, not users).
 MAX_JSON_INT_DIGITS = 100
@@ -171,6 +175,15 @@ def parse_int(token: str) -> int | None:
     return int(token) if _INT.fullmatch(token) else None
 
 
+def parse_float(token: str) -> float | None:
+    """An ASCII decimal number (``-1.5``, ``.5``, ``2e-3``, ``nan``, ``inf``) or None.
+
+    Stricter than ``float()``, which accepts Arabic-Indic or full-width digits and
+    ``1_000``. ``nan``/``inf`` parse: callers count and skip them.
+    """
+    return float(token) if _FLOAT.fullmatch(token) else None
+
+
 def _imread(path: str | Path, flags: int, what: str) -> np.ndarray:
     # np.frombuffer + imdecode copes with any path characters and never returns a partial
     # image silently: a truncated or foreign file gives None.
@@ -285,8 +298,10 @@ def number_lines(path: str | Path, sep: str | None = None,
     """Yield ``(line_number, values)`` for every non-blank line of a numeric text file.
 
     ``sep`` splits fields (None = any whitespace). ``columns`` (an int or allowed ints)
-    checks the field count. Non-numeric fields or a wrong count raise
-    :class:`DatasetError` naming ``file:line``. ``nan`` parses (callers count and skip it).
+    checks the field count. A field that is not an ASCII decimal number (``float()`` also
+    takes Arabic-Indic or full-width digits and ``1_000``) or a wrong count raises
+    :class:`DatasetError` naming ``file:line``. ``nan`` and ``inf`` parse (callers count
+    and skip them).
     """
     allowed = None if columns is None else ({columns} if isinstance(columns, int) else set(columns))
     for lineno, line in text_lines(path, "annotation file"):
@@ -294,10 +309,9 @@ def number_lines(path: str | Path, sep: str | None = None,
         if allowed is not None and len(fields) not in allowed:
             raise DatasetError(f"{path}:{lineno}: expected {' or '.join(map(str, sorted(allowed)))} "
                                f"numbers, got {len(fields)}: {line!r}")
-        try:
-            values = [float(f) for f in fields]
-        except ValueError:
-            raise DatasetError(f"{path}:{lineno}: non-numeric field in {line!r}") from None
+        values = [parse_float(f) for f in fields]
+        if None in values:
+            raise DatasetError(f"{path}:{lineno}: non-numeric field in {line!r}")
         yield lineno, values
 
 
