@@ -12,6 +12,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from jaxtog.data.io import DatasetError, read_json
+
 
 def add_comparisons(result: dict[str, Any]) -> None:
     """Per config: each variant's ratio to its ``base`` (else the first variant) in
@@ -42,9 +44,9 @@ def merge_results(paths: Sequence[str]) -> dict[str, Any]:
     result: dict[str, Any] = {}
     for p in paths:
         try:
-            data = json.loads(Path(p).read_text())
-        except (OSError, ValueError) as e:
-            print(f"--table {p}: {e}", file=sys.stderr)
+            data = read_json(p, "benchmark result")
+        except DatasetError as e:
+            print(f"--table: {e}", file=sys.stderr)
             continue
         if "setting" in data:                  # an eval.bench_torch result
             result.setdefault("torchvision", {})[data["setting"]] = data

@@ -57,10 +57,9 @@ def read_pcd_depth(path: str | Path, skips: SkipCounter, size: tuple[int, int] =
         f = line.split()
         if len(f) != 5:
             raise DatasetError(f"{path}:{lineno}: expected 'x y z rgb index', got {line!r}")
-        try:
-            z = float(f[2])
-        except ValueError:
-            raise DatasetError(f"{path}:{lineno}: non-numeric field in {line!r}") from None
+        z = io.parse_float(f[2])           # ASCII only (float() takes other scripts' digits)
+        if z is None:
+            raise DatasetError(f"{path}:{lineno}: non-numeric field in {line!r}")
         idx = io.parse_int(f[4])
         if idx is None:
             raise DatasetError(f"{path}:{lineno}: pixel index {f[4]!r} is not an integer")
