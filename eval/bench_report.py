@@ -5,9 +5,7 @@ prints it again from saved results.
 """
 from __future__ import annotations
 
-import json
 import sys
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
