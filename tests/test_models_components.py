@@ -359,3 +359,18 @@ def test_speed_switches_keep_the_gsmr_losses_and_gradients():
         num = sum(float(jnp.sum((a - b) ** 2)) for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(ref_grad)))
         den = sum(float(jnp.sum(b ** 2)) for b in jax.tree.leaves(ref_grad))
         assert (num / den) ** 0.5 < 1e-3, (sw, (num / den) ** 0.5)
+
+
+def test_mask_head_fused_norm_is_the_flax_norm():
+    """MaskHead(norm_impl="fused") loads the flax head's parameters and computes the same
+    logits and input gradients (float32, to rounding)."""
+    from jaxtog.models.heads import MaskHead
+    x = jax.random.normal(jax.random.key(3), (2, 3, 7, 7, 24), jnp.float32)
+    flax_head = MaskHead(channels=16, num_convs=2, norm_impl="flax")
+    fused_head = MaskHead(channels=16, num_convs=2, norm_impl="fused")
+    params = flax_head.init(jax.random.key(0), x)
+    assert jax.tree.structure(params) == jax.tree.structure(fused_head.init(jax.random.key(0), x))
+    np.testing.assert_allclose(fused_head.apply(params, x), flax_head.apply(params, x), rtol=1e-5, atol=1e-5)
+    loss = lambda head: lambda v: jnp.sum(jnp.sin(head.apply(params, v)))
+    g_fused, g_flax = jax.grad(loss(fused_head))(x), jax.grad(loss(flax_head))(x)
+    assert float(jnp.linalg.norm(g_fused - g_flax) / jnp.linalg.norm(g_flax)) < 1e-4   # float32 rounding

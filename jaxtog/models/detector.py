@@ -460,7 +460,7 @@ class MaskDetector(TwoStageDetector):
         super().setup()
         c = self.config
         self.mask_head = MaskHead(c.mask_head_channels, c.mask_head_convs, c.num_classes, c.head_norm,
-                                  c.compute_dtype)
+                                  c.compute_dtype, norm_impl=c.norm_impl)
 
     def roi_losses(self, batch, rb: RoiBatch):
         c = self.config

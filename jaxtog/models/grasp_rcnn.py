@@ -133,7 +133,7 @@ class GraspRCNN(TwoStageDetector):
         c = self.config
         boxes, scores, classes, valid = multiclass_detections(
             cls_logits, box_deltas, proposals, pvalid, image_hw, c.box_weights, c.detection_nms_iou, threshold,
-            c.max_detections, c.detection_pre_nms_topk)
+            c.max_detections, c.detection_pre_nms_topk, c.nms_impl)
         return boxes, scores, valid, {"classes": classes}
 
     def detection_outputs(self, pyr, boxes, valid, extra):

@@ -12,6 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from jaxtog.models import norm as fused_norm
 from jaxtog.models.resnet import group_count
 
 Dtype = Any
@@ -24,10 +25,14 @@ def _dense(features: int, dtype: Dtype, name: str, std: float | None = None,
                     bias_init=bias_init, name=name)
 
 
-def _norm(kind: str, dtype: Dtype, name: str):
-    """Head norm: GroupNorm ("group") or nothing ("none")."""
+def _norm(kind: str, dtype: Dtype, name: str, impl: str = "flax"):
+    """Head norm: GroupNorm ("group") or nothing ("none"). ``impl`` "fused" computes the
+    GroupNorm with :mod:`jaxtog.models.norm` (same parameters, same function to rounding;
+    the mask head's 4 norms see ~53 M elements a training step)."""
     if kind == "none":
         return lambda x: x
+    if kind == "group" and impl == "fused":
+        return lambda x: fused_norm.GroupNorm(group_count(x.shape[-1]), dtype=dtype, name=name)(x)
     if kind == "group":
         return lambda x: nn.GroupNorm(group_count(x.shape[-1]), dtype=dtype, param_dtype=jnp.float32,
                                       name=name)(x)
@@ -64,6 +69,7 @@ class MaskHead(nn.Module):
     num_classes: int = 2
     norm: str = "group"
     dtype: Dtype = jnp.float32
+    norm_impl: str = "flax"                # flax | fused (DetectorConfig.norm_impl)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -73,7 +79,7 @@ class MaskHead(nn.Module):
                   kernel_init=nn.initializers.variance_scaling(2.0, "fan_out", "normal"))
         for i in range(self.num_convs):
             h = nn.Conv(self.channels, (3, 3), padding=((1, 1), (1, 1)), name=f"conv{i + 1}", **kw)(h)
-            h = nn.relu(_norm(self.norm, self.dtype, f"norm{i + 1}")(h))
+            h = nn.relu(_norm(self.norm, self.dtype, f"norm{i + 1}", self.norm_impl)(h))
         h = nn.relu(nn.ConvTranspose(self.channels, (2, 2), (2, 2), name="deconv", **kw)(h))
         h = nn.Conv(self.num_classes, (1, 1), name="logits", **kw)(h)
         return h.reshape(b, p, 2 * s, 2 * s, self.num_classes).astype(jnp.float32)
