@@ -23,7 +23,6 @@ exit status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -31,15 +30,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from jaxtog import workdir as workdirs
-from jaxtog.configs import ConfigError
+from eval.segmenter import USER_ERRORS, report, workdir_dataset
 from jaxtog.data.detection_batches import FORMATS
-from jaxtog.data.io import DatasetError
 from jaxtog.metrics.grasp import grasp_success
 from jaxtog.ostog_models import GraspDetectorPredictor
 
 PAPER = {"ocid": 98.1, "cornell": 96.6}          # OS-TOG Table III, GA %
-USER_ERRORS = (ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError, ValueError)
 
 
 def image_grasps(sample) -> np.ndarray:
@@ -100,11 +96,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from train.detection import dataset
     from jaxtog.data.detection_batches import detect_format
     try:
-        config = workdirs.read_config(args.workdir)
+        config, root = workdir_dataset(args.workdir, args.data)
         ds = dict(config.get("dataset") or {})
-        root = args.data or ds.get("root")
-        if not root:
-            raise ConfigError(f"{workdirs.config_path(args.workdir)}: no dataset.root; give --data")
         if args.data:
             ds["format"] = "auto"
         if args.format:
@@ -119,12 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"grasp detector {args.workdir} (step {pred.step}) on {desc}")
     summary = evaluate(pred, reader, args.max_images, log_every=100)
     summary.update(workdir=str(args.workdir), step=pred.step, data=desc, format=fmt)
-    print("OS-TOG Table III (sub-models), grasp detection")
-    print("\n".join(table_rows(summary, fmt)))
-    print(f"({summary['num_images']} images, {summary['seconds']:.0f} s)")
-    if args.out:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "grasp_detector_summary.json").write_text(json.dumps(summary, indent=1))
+    report(summary, "grasp detection", table_rows(summary, fmt), args.out, "grasp_detector_summary")
     return 0
 
 

@@ -123,22 +123,11 @@ def table_rows(summary: dict[str, Any]) -> list[str]:
 
 
 # ----------------------------------------------------------------------- predictors
-def load_predictor(workdir: str | Path, step: int | None = None,
-                   score_threshold: float | None = None) -> SegmenterPredictor:
-    """The trained segmenter of ``workdir``; ``score_threshold`` replaces the config's."""
-    pred = SegmenterPredictor.from_workdir(workdir, step)
-    if score_threshold is None:
-        return pred
-    cfg = pred.config.replace(detection_score_threshold=float(score_threshold))
-    out = SegmenterPredictor(type(pred.model)(cfg), pred.variables)
-    out.workdir, out.step = pred.workdir, pred.step
-    return out
-
-
 def class_agnostic_segmenter(workdir: str | Path, score_threshold: float | None = None):
     """``crop [H, W, 3] uint8 -> (masks [N, H, W] bool, scores [N])`` of the segmenter
-    trained in ``workdir`` (the ``SegmentFn`` of :mod:`eval.affordance_transfer`)."""
-    pred = load_predictor(workdir, score_threshold=score_threshold)
+    trained in ``workdir`` (the ``SegmentFn`` of :mod:`eval.affordance_transfer`);
+    ``score_threshold`` replaces the config's."""
+    pred = SegmenterPredictor.from_workdir(workdir, score_threshold=score_threshold)
 
     def segment(crop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         out = pred(crop)
@@ -149,6 +138,27 @@ def class_agnostic_segmenter(workdir: str | Path, score_threshold: float | None 
 
 
 # ----------------------------------------------------------------------- command line
+# Shared with eval.grasp_detector (the other Table III sub-model).
+def workdir_dataset(workdir: str | Path, data: str | None) -> tuple[dict[str, Any], str]:
+    """``(workdir config, dataset root)``: ``data`` (``--data``), else the run's
+    ``dataset.root``; neither is a ConfigError naming the config file."""
+    config = workdirs.read_config(workdir)
+    root = data or (config.get("dataset") or {}).get("root")
+    if not root:
+        raise ConfigError(f"{workdirs.config_path(workdir)}: no dataset.root; give --data")
+    return config, root
+
+
+def report(summary: dict[str, Any], title: str, rows: Sequence[str], out: str | None, name: str) -> None:
+    """Print Table III's ``rows`` under ``title``; ``OUT/<name>.json`` when ``out``."""
+    print(f"OS-TOG Table III (sub-models), {title}")
+    print("\n".join(rows))
+    print(f"({summary['num_images']} images, {summary['seconds']:.0f} s)")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / f"{name}.json").write_text(json.dumps(summary, indent=1))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.segmenter", description=__doc__.split("\n\n")[0])
     ap.add_argument("--workdir", required=True, help="a train.segmenter run")
@@ -163,24 +173,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     from train import segmenter as ts
     from train.detection import dataset
     try:
-        config = workdirs.read_config(args.workdir)
-        root = args.data or (config.get("dataset") or {}).get("root")
-        if not root:
-            raise ConfigError(f"{workdirs.config_path(args.workdir)}: no dataset.root; give --data")
+        _, root = workdir_dataset(args.workdir, args.data)
         reader, desc = dataset(ts.SEGMENTER, {"format": "ocid"}, Path(root), "validation", args.split)
-        pred = load_predictor(args.workdir, args.step, AP_SCORE_FLOOR)
+        pred = SegmenterPredictor.from_workdir(args.workdir, args.step, score_threshold=AP_SCORE_FLOOR)
     except USER_ERRORS as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"segmenter {args.workdir} (step {pred.step}) on {desc}")
     summary = evaluate(pred, reader, args.score_threshold, args.match_iou, args.max_images, log_every=100)
     summary.update(workdir=str(args.workdir), step=pred.step, data=desc)
-    print("OS-TOG Table III (sub-models), segmentation")
-    print("\n".join(table_rows(summary)))
-    print(f"({summary['num_images']} images, {summary['seconds']:.0f} s)")
-    if args.out:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "segmenter_summary.json").write_text(json.dumps(summary, indent=1))
+    report(summary, "segmentation", table_rows(summary), args.out, "segmenter_summary")
     return 0
 
 

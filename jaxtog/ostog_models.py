@@ -49,7 +49,8 @@ def _check_image(image: Any) -> np.ndarray:
 
 
 class _Detector:
-    """Letterbox -> jitted ``detect`` -> jitted mapping back; subclasses map the outputs."""
+    """Letterbox -> jitted ``detect`` -> jitted mapping back; subclasses name their model
+    (``model_classes``) and map its outputs (``_map``)."""
 
     def __init__(self, model: Any, variables: Mapping[str, Any]):
         self.model, self.config = model, model.config
@@ -59,11 +60,19 @@ class _Detector:
         self.workdir: Path | None = None
         self.step: int | None = None
 
+    @staticmethod
+    def model_classes() -> tuple[type, type]:
+        """``(model class, model config class)`` (imported when first needed)."""
+        raise NotImplementedError
+
     @classmethod
-    def _build(cls, model_cls: type, config_cls: type, workdir: str | Path, step: int | None,
-               score_threshold: float | None = None):
+    def from_workdir(cls, workdir: str | Path, step: int | None = None, score_threshold: float | None = None):
+        """Config + checkpoint ``step`` (default latest) of a workdir; ``score_threshold``
+        replaces the config's ``detection_score_threshold`` (the model's own cut, inside
+        ``detect``)."""
+        model_cls, config_cls = cls.model_classes()
         config = model_config_from(read_config(workdir), str(Path(workdir) / "config.json"), config_cls)
-        if score_threshold is not None:     # the model's own cut (inside detect), replacing the config's
+        if score_threshold is not None:
             config = config.replace(detection_score_threshold=float(score_threshold))
         variables, step = restore_variables(workdir, step)
         pred = cls(model_cls(config), variables)
@@ -109,13 +118,10 @@ class SegmenterPredictor(_Detector):
 
     _map = staticmethod(_map_segments)
 
-    @classmethod
-    def from_workdir(cls, workdir: str | Path, step: int | None = None,
-                     score_threshold: float | None = None) -> "SegmenterPredictor":
-        """Config + checkpoint ``step`` (default latest) of a workdir; ``score_threshold``
-        replaces the config's ``detection_score_threshold``."""
+    @staticmethod
+    def model_classes():
         from jaxtog.models.mask_rcnn import MaskRCNN, MaskRCNNConfig
-        return cls._build(MaskRCNN, MaskRCNNConfig, workdir, step, score_threshold)
+        return MaskRCNN, MaskRCNNConfig
 
 
 class GraspDetectorPredictor(_Detector):
@@ -127,13 +133,10 @@ class GraspDetectorPredictor(_Detector):
 
     _map = staticmethod(_map_grasps)
 
-    @classmethod
-    def from_workdir(cls, workdir: str | Path, step: int | None = None,
-                     score_threshold: float | None = None) -> "GraspDetectorPredictor":
-        """Config + checkpoint ``step`` (default latest) of a workdir; ``score_threshold``
-        replaces the config's ``detection_score_threshold``."""
+    @staticmethod
+    def model_classes():
         from jaxtog.models.grasp_rcnn import GraspRCNN, GraspRCNNConfig
-        return cls._build(GraspRCNN, GraspRCNNConfig, workdir, step, score_threshold)
+        return GraspRCNN, GraspRCNNConfig
 
 
 class MatcherEmbedder:

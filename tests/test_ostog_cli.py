@@ -6,30 +6,21 @@ dataset's own database, answers with a stated outcome and draws the six panels, 
 the answer is right (the reasoning is tested with fakes in tests/test_ostog.py).
 """
 import json
-import os
 
 import cv2
 import jax
 import numpy as np
 import pytest
 
-from test_ostog_models import model_section, random_variables, write_workdir
+from test_ostog_models import model_section, random_variables, rendered_scene, write_workdir
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def scene_and_models(tmp_path_factory):
-    from sim import make_dataset as md
-    try:
-        from sim.render import SceneRenderer
-        SceneRenderer(64, 48).close()
-    except Exception as e:  # no EGL/OSMesa here
-        pytest.skip(f"no offscreen OpenGL (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): {e}")
     root = tmp_path_factory.mktemp("ostog_cli")
-    data = root / "data"
-    md.generate(data, md.DatasetConfig(scenes=1, seed=3, views=("top",), max_objects=4, width=320, height=240,
-                                       instances=2), workers=1, progress=False)
+    data = rendered_scene(root / "data")
     from jaxtog.models.embedder import Embedder
     from jaxtog.models.detector import init_detector_variables
     from jaxtog.models.grasp_rcnn import GraspRCNN, tiny_grasp_rcnn_config

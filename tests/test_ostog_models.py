@@ -15,6 +15,21 @@ from jaxtog.predict import model_config_from
 from jaxtog.workdir import checkpoint_manager, save_checkpoint, write_config
 
 
+def rendered_scene(root):
+    """One rendered synthetic 320x240 scene (seed 3: marker, two bowls, frying pan) at
+    ``root``, for the OS-TOG tests that need a real scene; skips without offscreen OpenGL."""
+    import os
+    from sim import make_dataset as md
+    try:
+        from sim.render import SceneRenderer
+        SceneRenderer(64, 48).close()
+    except Exception as e:  # no EGL/OSMesa here
+        pytest.skip(f"no offscreen OpenGL (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): {e}")
+    md.generate(root, md.DatasetConfig(scenes=1, seed=3, views=("top",), max_objects=4, width=320, height=240,
+                                       instances=2), workers=1, progress=False)
+    return root
+
+
 def model_section(config) -> dict:
     return {f.name: (dict(getattr(config, f.name)) if f.name == "loss_weights" else getattr(config, f.name))
             for f in dataclasses.fields(config)}

@@ -8,7 +8,6 @@ presentations, 2 matched; intra-class scores equal the floor's; Table VI's in-re
 verdicts follow the ground-truth part masks.
 """
 import argparse
-import os
 
 import numpy as np
 import pytest
@@ -19,6 +18,7 @@ from jaxtog.data.segments import magnified_segment
 from jaxtog.database import load_database, reference_image
 from jaxtog.ostog import OSTOG
 from sim import trial_data as td
+from test_ostog_models import rendered_scene
 
 SIZE = 64
 DROPPED = "frying_pan"
@@ -26,16 +26,7 @@ DROPPED = "frying_pan"
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    from sim import make_dataset as md
-    try:
-        from sim.render import SceneRenderer
-        SceneRenderer(64, 48).close()
-    except Exception as e:  # no EGL/OSMesa here
-        pytest.skip(f"no offscreen OpenGL (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): {e}")
-    root = tmp_path_factory.mktemp("ostog_tables") / "data"
-    md.generate(root, md.DatasetConfig(scenes=1, seed=3, views=("top",), max_objects=4, width=320, height=240,
-                                       instances=2), workers=1, progress=False)
-    return root
+    return rendered_scene(tmp_path_factory.mktemp("ostog_tables") / "data")
 
 
 def _centre(mask):

@@ -41,6 +41,7 @@ from train import loop
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 CONFIG_NAMES = ("default", "tiny")
+# What a command-line user can get wrong (train.gsmr's too): one line `error: ...`, exit status 2.
 USER_ERRORS = (configs.ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError)
 
 
@@ -145,19 +146,25 @@ def dataset(det: Detector, ds: Mapping[str, Any], root: Path, role: str, split_n
         raise configs.ConfigError(f"config dataset section: {e}") from None
 
 
-def make_model_fns(det: Detector, mcfg):
-    """``(init_fn, loss_fn)`` for :func:`train.loop.train`: the loss is ``losses["total"]``,
-    every term and the model's aux scalars are logged."""
-    model = det.model_cls(mcfg)
+def model_fns(model: Any, init: Callable[[Any, jax.Array], Mapping[str, Any]], mcfg):
+    """``(init_fn, loss_fn)`` for :func:`train.loop.train` of any two-stage detector
+    (``model.apply(variables, batch, train=True, rngs={"sample": rng}) -> (losses, aux)``;
+    ``init(mcfg, rng)`` its variables): the loss is ``losses["total"]``, every other term
+    and the model's aux scalars are logged. GSMR-CNN's trainer uses it too."""
 
     def init_fn(rng):
-        return det.init(mcfg, rng)
+        return init(mcfg, rng)
 
     def loss_fn(params, extra, batch, rng):
         losses, aux = model.apply({"params": params, **extra}, batch, train=True, rngs={"sample": rng})
         return losses["total"], {**{k: v for k, v in losses.items() if k != "total"}, **aux}
 
     return init_fn, loss_fn
+
+
+def make_model_fns(det: Detector, mcfg):
+    """:func:`model_fns` of ``det``'s model."""
+    return model_fns(det.model_cls(mcfg), det.init, mcfg)
 
 
 def train(det: Detector, config: Mapping[str, Any], workdir: str | Path, init_from: str | Path | None = None,
@@ -187,19 +194,57 @@ def train(det: Detector, config: Mapping[str, Any], workdir: str | Path, init_fr
 
 
 # ============================================================================ command line
-def parse_args(det: Detector, argv: Sequence[str] | None):
-    ap = argparse.ArgumentParser(prog=f"python -m train.{det.family}", description=f"Train the {det.title}.")
-    ap.add_argument("--config", help=f"one of {CONFIG_NAMES} or a config .py file "
-                    "(default: 'default' on a GPU, a tiny demonstration on a CPU)")
-    ap.add_argument("--workdir", help=f"checkpoints + metrics (default runs/{det.family}_<config>)")
+# The pieces every trainer's command line shares (this module's main and train.gsmr's).
+def add_common_flags(ap: argparse.ArgumentParser, config_help: str, workdir_help: str, data_help: str) -> None:
+    """``--config --workdir --steps --batch-size --data --init-from --set --no-progress``."""
+    ap.add_argument("--config", help=config_help)
+    ap.add_argument("--workdir", help=workdir_help)
     ap.add_argument("--steps", type=int)
     ap.add_argument("--batch-size", type=int)
-    formats = "an OCID-grasp layout folder" + (" or a Cornell folder" if "cornell" in det.formats else "")
-    ap.add_argument("--data", help=f"{formats} (default: the synthetic default)")
+    ap.add_argument("--data", help=data_help)
     ap.add_argument("--init-from", help="workdir whose latest params start this run (fine-tuning)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config value, e.g. --set optim.lr=0.01 (repeatable)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def apply_common_flags(config: dict[str, Any], args, override: Callable[[dict[str, Any], str], None]) -> None:
+    """``--set`` items (through ``override``), then ``--steps``, ``--batch-size``, ``--data``."""
+    for item in args.set:
+        override(config, item)
+    if args.steps is not None:
+        config["train"]["steps"] = args.steps
+    if args.batch_size is not None:
+        config["train"]["batch_size"] = args.batch_size
+    if args.data is not None:
+        config["dataset"]["root"] = args.data
+
+
+def run_and_report(run: Callable[[], loop.TrainResult], workdir: Path, evaluate: str) -> int:
+    """Run the training; print how it ended and the command that evaluates it. Exit
+    status 0, 1 for a non-finite loss, 2 for a user error (one line ``error: ...``)."""
+    try:
+        res = run()
+    except loop.NonFiniteLoss as e:
+        print(f"\nERROR: {e}", file=sys.stderr)
+        return 1
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    m = res.last_metrics
+    loss = f"loss {m['loss']:.4f}" if "loss" in m else "no loss logged"
+    rate = f"; {res.images_per_s:.1f} images/s" if res.images_per_s else ""      # none when nothing trained
+    print(f"finished: step {res.step} ({res.status}); {loss}{rate}; workdir {workdir}")
+    print(f"evaluate:  {evaluate}")
+    return 0
+
+
+def parse_args(det: Detector, argv: Sequence[str] | None):
+    ap = argparse.ArgumentParser(prog=f"python -m train.{det.family}", description=f"Train the {det.title}.")
+    formats = "an OCID-grasp layout folder" + (" or a Cornell folder" if "cornell" in det.formats else "")
+    add_common_flags(ap, f"one of {CONFIG_NAMES} or a config .py file (default: 'default' on a GPU, a tiny "
+                     "demonstration on a CPU)", f"checkpoints + metrics (default runs/{det.family}_<config>)",
+                     f"{formats} (default: the synthetic default)")
     return ap.parse_args(argv)
 
 
@@ -212,14 +257,7 @@ def build_config(det: Detector, args) -> tuple[dict[str, Any], str, bool]:
         tiny = importlib.import_module(f"train.configs.{det.family}_tiny")
         for k, v in tiny.DEMO.items():
             apply_override(det, config, f"{k}={v!r}")
-    for item in args.set:
-        apply_override(det, config, item)
-    if args.steps is not None:
-        config["train"]["steps"] = args.steps
-    if args.batch_size is not None:
-        config["train"]["batch_size"] = args.batch_size
-    if args.data is not None:
-        config["dataset"]["root"] = args.data
+    apply_common_flags(config, args, lambda c, item: apply_override(det, c, item))
     return config, name, demo
 
 
@@ -236,16 +274,5 @@ def main(det: Detector, argv: Sequence[str] | None = None) -> int:
     if demo:
         print(f"No GPU found: running a short DEMONSTRATION (tiny {det.title}, {config['train']['steps']} "
               f"steps). For the full configuration run on a GPU:  python -m train.{det.family} --config default")
-    try:
-        res = train(det, config, workdir, init_from=args.init_from, progress=not args.no_progress)
-    except loop.NonFiniteLoss as e:
-        print(f"\nERROR: {e}", file=sys.stderr)
-        return 1
-    except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    m = res.last_metrics
-    loss = f"loss {m['loss']:.4f}" if "loss" in m else "no loss logged"
-    print(f"finished: step {res.step} ({res.status}); {loss}; {res.images_per_s:.1f} images/s; workdir {workdir}")
-    print(f"evaluate:  python -m eval.{det.family} --workdir {workdir}")
-    return 0
+    return run_and_report(lambda: train(det, config, workdir, init_from=args.init_from, progress=not args.no_progress),
+                          workdir, f"python -m eval.{det.family} --workdir {workdir}")

@@ -43,11 +43,10 @@ from jaxtog.data.pipeline import ExampleConfig, GSMRBatches, model_inputs
 from jaxtog.data.targets import TargetIndex
 from jaxtog.predict import model_config_from
 from train import loop
+from train.detection import USER_ERRORS, add_common_flags, apply_common_flags, model_fns, run_and_report
 
 CONFIG_NAMES = ("paper", "quick", "tiny")
 CONFIG_DIR = Path(__file__).parent / "configs"
-# What a command-line user can get wrong; main() prints these as one line and exits 2.
-USER_ERRORS = (configs.ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError)
 
 
 # ============================================================================ config
@@ -127,18 +126,9 @@ def training_reader(root: Path, split: str, train_split: str | None):
 
 # ============================================================================ model
 def make_model_fns(mcfg):
-    """``(init_fn, loss_fn)`` for :func:`train.loop.train`."""
+    """``(init_fn, loss_fn)`` for :func:`train.loop.train` (:func:`train.detection.model_fns`)."""
     from jaxtog.models.gsmr import GSMRCNN, init_variables
-    model = GSMRCNN(mcfg)
-
-    def init_fn(rng):
-        return init_variables(mcfg, rng)
-
-    def loss_fn(params, extra, batch, rng):
-        losses, aux = model.apply({"params": params, **extra}, batch, train=True, rngs={"sample": rng})
-        return losses["total"], {**{k: v for k, v in losses.items() if k != "total"}, **aux}
-
-    return init_fn, loss_fn
+    return model_fns(GSMRCNN(mcfg), init_variables, mcfg)
 
 
 # ============================================================================ run
@@ -179,17 +169,10 @@ def train(config: Mapping[str, Any], workdir: str | Path, init_from: str | Path 
 
 def parse_args(argv: Sequence[str] | None):
     ap = argparse.ArgumentParser(prog="python -m train.gsmr", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", help=f"one of {CONFIG_NAMES} or a config .py file "
-                    "(default: paper on a GPU, a tiny demonstration on a CPU)")
-    ap.add_argument("--workdir", help="checkpoints + metrics (default runs/gsmr_<config>_<split>)")
-    ap.add_argument("--steps", type=int)
-    ap.add_argument("--batch-size", type=int)
+    add_common_flags(ap, f"one of {CONFIG_NAMES} or a config .py file (default: paper on a GPU, a tiny "
+                     "demonstration on a CPU)", "checkpoints + metrics (default runs/gsmr_<config>_<split>)",
+                     "an OCID-grasp layout folder (default: the synthetic default)")
     ap.add_argument("--split", choices=("image", "object"))
-    ap.add_argument("--data", help="an OCID-grasp layout folder (default: the synthetic default)")
-    ap.add_argument("--init-from", help="workdir whose latest params start this run (fine-tuning)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config value, e.g. --set optim.lr=0.01 (repeatable)")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap.parse_args(argv)
 
 
@@ -202,16 +185,9 @@ def build_config(args) -> tuple[dict[str, Any], str, bool]:
         from train.configs.gsmr_tiny import DEMO
         for k, v in DEMO.items():
             apply_override(config, f"{k}={v!r}")
-    for item in args.set:
-        apply_override(config, item)
-    if args.steps is not None:
-        config["train"]["steps"] = args.steps
-    if args.batch_size is not None:
-        config["train"]["batch_size"] = args.batch_size
+    apply_common_flags(config, args, apply_override)
     if args.split is not None:
         config["dataset"]["split"] = args.split
-    if args.data is not None:
-        config["dataset"]["root"] = args.data
     return config, name, demo
 
 
@@ -231,23 +207,13 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{config['train']['steps']} steps; a few minutes on 2 cores). It shows the pipeline "
               "end to end; it is not the paper's configuration.\n"
               "For the full configuration run on a GPU:  python -m train.gsmr --config paper")
-    try:
-        res = train(config, workdir, init_from=args.init_from, progress=not args.no_progress)
-    except loop.NonFiniteLoss as e:
-        print(f"\nERROR: {e}", file=sys.stderr)
-        return 1
-    except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    m = res.last_metrics
-    loss = f"loss {m['loss']:.4f}" if "loss" in m else "no loss logged"
-    rate = f"; {res.images_per_s:.1f} images/s" if res.images_per_s else ""
-    print(f"finished: step {res.step} ({res.status}); {loss}{rate}; workdir {workdir}")
-    print(f"evaluate:  python -m eval.gsmr --workdir {workdir} --split {split}"
-          + (f" --data {config['dataset']['root']}" if config['dataset'].get('root') else ""))
-    if demo:
+    evaluate = (f"python -m eval.gsmr --workdir {workdir} --split {split}"
+                + (f" --data {config['dataset']['root']}" if config['dataset'].get('root') else ""))
+    rc = run_and_report(lambda: train(config, workdir, init_from=args.init_from, progress=not args.no_progress),
+                        workdir, evaluate)
+    if rc == 0 and demo:
         print("(demonstration only; full configuration:  python -m train.gsmr --config paper)")
-    return 0
+    return rc
 
 
 if __name__ == "__main__":

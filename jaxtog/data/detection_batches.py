@@ -5,8 +5,9 @@ Both are batch sources of :mod:`jaxtog.data.pipeline`'s protocol (``spec()``,
 pipeline.Prefetcher` and :func:`train.loop.train` use them as they use
 :class:`~jaxtog.data.pipeline.GSMRBatches`), over any reader of
 :class:`~jaxtog.data.schema.Sample` s (OCID-grasp layout, synthetic scenes, Cornell).
-Example ``j`` of batch ``k`` reads position ``k * B + j`` of GSMR-CNN's per-epoch
-permutation (:meth:`GSMRBatches.position_index`, shared, not copied) and draws from
+The batch logic is GSMR-CNN's, inherited from
+:class:`~jaxtog.data.pipeline.RandomAccessBatches`: example ``j`` of batch ``k`` reads
+position ``k * B + j`` of the per-epoch permutation and draws from
 ``default_rng((seed, k, j))``; a sample that cannot be used is replaced by a random
 draw and counted. Scene augmentation (:func:`jaxtog.data.augment.augment_scene`) moves
 labels with pixels; then the image is resized (aspect kept) and padded bottom/right to
@@ -39,8 +40,8 @@ import numpy as np
 
 from jaxtog.data.augment import AugmentConfig, augment_scene
 from jaxtog.data.io import DatasetError
-from jaxtog.data.pipeline import SKIP_NO_MASKS, SKIP_UNREADABLE, GSMRBatches, SampleSource, fit_to_size
-from jaxtog.data.schema import Sample, SkipCounter
+from jaxtog.data.pipeline import RandomAccessBatches, data_config_from_dict, fit_to_size, sample_name
+from jaxtog.data.schema import Sample
 from jaxtog.splits import check_root, resolve_split_file
 
 SEGMENTER_KEYS = ("image", "gt_boxes", "gt_masks", "gt_valid")
@@ -74,81 +75,22 @@ class DetectionExampleConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "DetectionExampleConfig":
-        d = dict(d)
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - fields)
-        if unknown:
-            raise ValueError(f"unknown data settings {unknown}; known: {sorted(fields)}")
-        if "augment" in d and not isinstance(d["augment"], AugmentConfig):
-            d["augment"] = AugmentConfig.from_dict(d["augment"])
-        if "image_size" in d:
-            d["image_size"] = tuple(int(v) for v in d["image_size"])
-        return cls(**d)
+        return data_config_from_dict(cls, d)
 
 
-class _DetectionBatches:
-    """The shared batch logic; subclasses say what an example holds (``example_spec``),
-    how a sample becomes one (``prepare``) and how it is written (``write``)."""
+class _DetectionBatches(RandomAccessBatches):
+    """A prepared example is ``(fitted sample, scale)``; subclasses say what an example
+    holds (``example_spec``), how a sample becomes one (``prepare``) and how its labels
+    are written (``write_labels``); the bookkeeping is written here."""
 
-    position_index = GSMRBatches.position_index     # GSMR-CNN's per-epoch permutation
+    def write(self, example: tuple[Sample, float], index: int, out: Mapping[str, np.ndarray], j: int) -> None:
+        sample, scale = example
+        self.write_labels(sample, out, j)
+        out["scale"][j] = scale
+        out["sample_index"][j] = index
 
-    def __init__(self, dataset: SampleSource, batch_size: int, cfg: DetectionExampleConfig, seed: int = 0,
-                 process_index: int = 0, process_count: int = 1):
-        if len(dataset) == 0:
-            raise ValueError("the dataset has no samples")
-        if batch_size % process_count:
-            raise ValueError(f"batch size {batch_size} is not divisible by {process_count} processes")
-        self.dataset, self.cfg, self.seed = dataset, cfg, int(seed)
-        self.global_batch = int(batch_size)
-        self.local_batch = batch_size // process_count
-        self.offset = process_index * self.local_batch
-        self._perm: tuple[int, np.ndarray] | None = None
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def example_spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    def write_labels(self, sample: Sample, out: Mapping[str, np.ndarray], j: int) -> None:
         raise NotImplementedError
-
-    def spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-        return {k: ((self.local_batch,) + s, d) for k, (s, d) in self.example_spec().items()}
-
-    def read(self, index: int, skips: SkipCounter) -> Sample | None:
-        try:
-            return self.dataset[index]
-        except DatasetError as e:
-            skips.skip(SKIP_UNREADABLE, str(e).splitlines()[0])
-            return None
-
-    def prepare(self, index: int, rng: np.random.Generator, skips: SkipCounter) -> tuple[Sample, float] | None:
-        raise NotImplementedError
-
-    def write(self, sample: Sample, scale: float, index: int, out: Mapping[str, np.ndarray], j: int) -> None:
-        raise NotImplementedError
-
-    def fill(self, k: int, out: Mapping[str, np.ndarray]) -> dict[str, int]:
-        """Write this process's share of batch ``k`` into ``out``; returns skip counts."""
-        skips = SkipCounter()
-        for j in range(self.local_batch):
-            g = self.offset + j
-            rng = np.random.default_rng((self.seed, k, g))
-            index = self.position_index(k * self.global_batch + g)
-            for _ in range(self.cfg.max_tries):
-                got = self.prepare(index, rng, skips)
-                if got is not None:
-                    break
-                index = int(rng.integers(len(self.dataset)))
-            else:
-                raise RuntimeError(f"batch {k}: {self.cfg.max_tries} draws found no usable image; {skips.report()}")
-            self.write(*got, index, out, j)
-            out["scale"][j] = got[1]
-            out["sample_index"][j] = index
-        return dict(skips.counts)
-
-    def batch(self, k: int) -> tuple[dict[str, np.ndarray], dict[str, int]]:
-        """Batch ``k`` as fresh arrays, and its skip counts."""
-        out = {name: np.zeros(shape, dtype) for name, (shape, dtype) in self.spec().items()}
-        return out, self.fill(k, out)
 
 
 def _bookkeeping() -> dict[str, tuple[tuple[int, ...], np.dtype]]:
@@ -156,7 +98,8 @@ def _bookkeeping() -> dict[str, tuple[tuple[int, ...], np.dtype]]:
 
 
 class SegmenterBatches(_DetectionBatches):
-    """Class-agnostic instance batches (module doc); args as :class:`GSMRBatches`'."""
+    """Class-agnostic instance batches (module doc); args as
+    :class:`~jaxtog.data.pipeline.RandomAccessBatches`', ``cfg`` a :class:`DetectionExampleConfig`."""
 
     def example_spec(self):
         (h, w), i = self.cfg.image_size, self.cfg.max_instances
@@ -164,20 +107,16 @@ class SegmenterBatches(_DetectionBatches):
                 "gt_masks": ((i, h, w), np.dtype(bool)), "gt_valid": ((i,), np.dtype(bool)), **_bookkeeping()}
 
     def prepare(self, index, rng, skips):
-        sample = self.read(index, skips)
+        sample = self.read(index, skips, need_masks=True)
         if sample is None:
             return None
-        where = str(sample.meta.get("path", f"sample {index}"))
-        if sample.masks is None:
-            skips.skip(SKIP_NO_MASKS, where)
-            return None
         if sample.num_instances == 0:
-            skips.skip(SKIP_NO_INSTANCES, where)
+            skips.skip(SKIP_NO_INSTANCES, sample_name(sample, index))
             return None
         n = sample.num_instances
         keep = np.arange(n)
         if n > self.cfg.max_instances:
-            skips.skip(SKIP_EXTRA_INSTANCES, where, n - self.cfg.max_instances)
+            skips.skip(SKIP_EXTRA_INSTANCES, sample_name(sample, index), n - self.cfg.max_instances)
             keep = np.sort(rng.choice(n, self.cfg.max_instances, replace=False))
         sample = dataclasses.replace(sample, boxes=sample.boxes[keep], masks=sample.masks[keep],
                                      category_ids=sample.category_ids[keep],
@@ -186,7 +125,7 @@ class SegmenterBatches(_DetectionBatches):
                                      depth=None, affordance_masks=None)
         return fit_to_size(augment_scene(sample, rng, self.cfg.augment), self.cfg.image_size)
 
-    def write(self, sample, scale, index, out, j):
+    def write_labels(self, sample, out, j):
         n = sample.num_instances
         for key in ("gt_boxes", "gt_masks", "gt_valid"):
             out[key][j] = 0
@@ -208,13 +147,12 @@ class GraspBatches(_DetectionBatches):
         sample = self.read(index, skips)
         if sample is None:
             return None
-        where = str(sample.meta.get("path", f"sample {index}"))
         grasps = sample.grasps[sample.grasp_valid].astype(np.float32)
         if len(grasps) == 0:
-            skips.skip(SKIP_NO_GRASPS, where)
+            skips.skip(SKIP_NO_GRASPS, sample_name(sample, index))
             return None
         if len(grasps) > self.cfg.max_grasps:
-            skips.skip(SKIP_EXTRA_GRASPS, where, len(grasps) - self.cfg.max_grasps)
+            skips.skip(SKIP_EXTRA_GRASPS, sample_name(sample, index), len(grasps) - self.cfg.max_grasps)
             grasps = grasps[np.sort(rng.choice(len(grasps), self.cfg.max_grasps, replace=False))]
         # One pseudo-instance holding every grasp, so augmentation moves them all; no masks
         # are needed (nor resized).
@@ -224,7 +162,7 @@ class GraspBatches(_DetectionBatches):
                         grasp_valid=np.ones((1, len(grasps)), bool), meta=sample.meta)
         return fit_to_size(augment_scene(pooled, rng, self.cfg.augment), self.cfg.image_size)
 
-    def write(self, sample, scale, index, out, j):
+    def write_labels(self, sample, out, j):
         n = sample.grasps.shape[1]
         out["image"][j] = sample.image
         out["gt_grasps"][j] = 0

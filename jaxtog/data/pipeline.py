@@ -79,16 +79,24 @@ class ExampleConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "ExampleConfig":
-        d = dict(d)
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - fields)
-        if unknown:
-            raise ValueError(f"unknown data settings {unknown}; known: {sorted(fields)}")
-        if "augment" in d and not isinstance(d["augment"], AugmentConfig):
-            d["augment"] = AugmentConfig.from_dict(d["augment"])
-        if "image_size" in d:
-            d["image_size"] = tuple(int(v) for v in d["image_size"])
-        return cls(**d)
+        return data_config_from_dict(cls, d)
+
+
+def data_config_from_dict(cls: type, d: Mapping[str, Any]) -> Any:
+    """A ``data`` config dataclass (``cls``: :class:`ExampleConfig` or
+    :class:`jaxtog.data.detection_batches.DetectionExampleConfig`) from a config
+    section: unknown keys are a ValueError listing the known ones; ``augment`` becomes an
+    :class:`AugmentConfig`, ``image_size`` a tuple of ints."""
+    d = dict(d)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f"unknown data settings {unknown}; known: {sorted(fields)}")
+    if "augment" in d and not isinstance(d["augment"], AugmentConfig):
+        d["augment"] = AugmentConfig.from_dict(d["augment"])
+    if "image_size" in d:
+        d["image_size"] = tuple(int(v) for v in d["image_size"])
+    return cls(**d)
 
 
 # --------------------------------------------------------------------------- one example
@@ -208,42 +216,61 @@ def write_example(sample: Sample, scale: float, target: np.ndarray, index: int,
 
 
 # --------------------------------------------------------------------------- batches
-class GSMRBatches:
-    """Random-access batches: ``fill(k, out)`` writes batch ``k`` (this process's share).
+def sample_name(sample: Sample, index: int) -> str:
+    """A sample's name in skip reports: its path, else ``sample <index>``."""
+    return str(sample.meta.get("path", f"sample {index}"))
+
+
+class RandomAccessBatches:
+    """What every batch source shares: ``fill(k, out)`` writes batch ``k`` (this
+    process's share) into preallocated arrays, a function of ``(seed, k)`` only.
+
+    Example ``j`` of batch ``k`` reads position ``k * B + j`` of a per-epoch permutation
+    (:meth:`position_index`) and draws from ``default_rng((seed, k, j))``; a sample that
+    :meth:`prepare` cannot use (None, counted in the skips) is replaced by a random draw
+    from the same generator, up to ``cfg.max_tries`` times. Subclasses define
+    :meth:`example_spec` (one example's arrays), :meth:`prepare` and :meth:`write`.
 
     Args:
       dataset: ``len()`` and ``[i] -> Sample`` (e.g. ``jaxtog.data.ocid.OCIDGrasp``).
       batch_size: the GLOBAL batch size (all processes together).
-      cfg: :class:`ExampleConfig`.
-      seed: data seed; batch k is a function of ``(seed, k)`` only.
-      target_index: needed for ``cfg.target_mode`` "instance" / "category".
+      cfg: the example config (a ``max_tries`` field).
+      seed: data seed.
       process_index, process_count: multi-host share (process p makes examples
         ``p * B_local .. (p + 1) * B_local - 1`` of every global batch).
     Picklable (workers receive a copy) when ``dataset`` is.
     """
 
-    def __init__(self, dataset: SampleSource, batch_size: int, cfg: ExampleConfig, seed: int = 0,
-                 target_index: TargetIndex | None = None, process_index: int = 0,
-                 process_count: int = 1):
+    def __init__(self, dataset: SampleSource, batch_size: int, cfg: Any, seed: int = 0,
+                 process_index: int = 0, process_count: int = 1):
         if len(dataset) == 0:
             raise ValueError("the dataset has no samples")
         if batch_size % process_count:
             raise ValueError(f"batch size {batch_size} is not divisible by {process_count} processes")
-        if cfg.target_mode != "same" and target_index is None:
-            raise ValueError(f"target_mode {cfg.target_mode!r} needs a TargetIndex "
-                             "(TargetIndex.build over the dataset)")
         self.dataset, self.cfg, self.seed = dataset, cfg, int(seed)
         self.global_batch = int(batch_size)
         self.local_batch = batch_size // process_count
         self.offset = process_index * self.local_batch
-        self.target_index = target_index
         self._perm: tuple[int, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.dataset)
 
+    def example_spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """``{key: (shape, dtype)}`` of one example."""
+        raise NotImplementedError
+
+    def prepare(self, index: int, rng: np.random.Generator, skips: SkipCounter) -> tuple | None:
+        """The example of dataset index ``index`` (what :meth:`write` takes), or None
+        (counted in ``skips``)."""
+        raise NotImplementedError
+
+    def write(self, example: tuple, index: int, out: Mapping[str, np.ndarray], j: int) -> None:
+        """Write a prepared example into row ``j`` of ``out``."""
+        raise NotImplementedError
+
     def spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-        return {k: ((self.local_batch,) + s, d) for k, (s, d) in example_spec(self.cfg).items()}
+        return {k: ((self.local_batch,) + s, d) for k, (s, d) in self.example_spec().items()}
 
     def position_index(self, position: int) -> int:
         """Dataset index at global position ``position`` (a fresh permutation per epoch)."""
@@ -254,6 +281,60 @@ class GSMRBatches:
             perm = (epoch, np.random.default_rng((self.seed, 7919, epoch)).permutation(n))
             self._perm = perm
         return int(perm[1][pos])
+
+    def read(self, index: int, skips: SkipCounter, need_masks: bool = False) -> Sample | None:
+        """``dataset[index]``, or None (counted) for an unreadable sample or, with
+        ``need_masks``, one without instance masks."""
+        try:
+            sample = self.dataset[index]
+        except DatasetError as e:
+            skips.skip(SKIP_UNREADABLE, str(e).splitlines()[0])
+            return None
+        if need_masks and sample.masks is None:
+            skips.skip(SKIP_NO_MASKS, sample_name(sample, index))
+            return None
+        return sample
+
+    def fill(self, k: int, out: Mapping[str, np.ndarray]) -> dict[str, int]:
+        """Write this process's share of batch ``k`` into ``out``; returns skip counts."""
+        skips = SkipCounter()
+        for j in range(self.local_batch):
+            g = self.offset + j
+            rng = np.random.default_rng((self.seed, k, g))
+            index = self.position_index(k * self.global_batch + g)
+            for _ in range(self.cfg.max_tries):
+                got = self.prepare(index, rng, skips)
+                if got is not None:
+                    break
+                index = int(rng.integers(len(self.dataset)))
+            else:
+                raise RuntimeError(f"batch {k}: {self.cfg.max_tries} draws found no usable image; "
+                                   f"{skips.report()}")
+            self.write(got, index, out, j)
+        return dict(skips.counts)
+
+    def batch(self, k: int) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+        """Batch ``k`` as fresh arrays, and its skip counts."""
+        out = {name: np.zeros(shape, dtype) for name, (shape, dtype) in self.spec().items()}
+        return out, self.fill(k, out)
+
+
+class GSMRBatches(RandomAccessBatches):
+    """GSMR-CNN's batches (module doc); args as :class:`RandomAccessBatches`', with
+    ``cfg`` an :class:`ExampleConfig` and ``target_index`` needed for
+    ``cfg.target_mode`` "instance" / "category"."""
+
+    def __init__(self, dataset: SampleSource, batch_size: int, cfg: ExampleConfig, seed: int = 0,
+                 target_index: TargetIndex | None = None, process_index: int = 0,
+                 process_count: int = 1):
+        super().__init__(dataset, batch_size, cfg, seed, process_index, process_count)
+        if cfg.target_mode != "same" and target_index is None:
+            raise ValueError(f"target_mode {cfg.target_mode!r} needs a TargetIndex "
+                             "(TargetIndex.build over the dataset)")
+        self.target_index = target_index
+
+    def example_spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        return example_spec(self.cfg)
 
     def _target_image(self, sample: Sample, index: int, inst: int, rng: np.random.Generator) -> np.ndarray:
         c = self.cfg
@@ -273,18 +354,12 @@ class GSMRBatches:
                 ) -> tuple[Sample, float, np.ndarray] | None:
         """Example from dataset index ``index``, or None (counted in ``skips``)."""
         c = self.cfg
-        try:
-            sample = self.dataset[index]
-        except DatasetError as e:
-            skips.skip(SKIP_UNREADABLE, str(e).splitlines()[0])
-            return None
-        where = str(sample.meta.get("path", f"sample {index}"))
-        if sample.masks is None:
-            skips.skip(SKIP_NO_MASKS, where)
+        sample = self.read(index, skips, need_masks=True)
+        if sample is None:
             return None
         t = pick_target_instance(sample, rng)
         if t is None:
-            skips.skip(SKIP_NO_GRASPS, where)
+            skips.skip(SKIP_NO_GRASPS, sample_name(sample, index))
             return None
         keep = target_category_instances(sample, t, c.max_instances, rng)
         target = self._target_image(sample, index, t, rng)
@@ -293,28 +368,9 @@ class GSMRBatches:
         sample, scale = fit_to_size(sample, c.image_size)
         return sample, scale, target
 
-    def fill(self, k: int, out: Mapping[str, np.ndarray]) -> dict[str, int]:
-        """Write this process's share of batch ``k`` into ``out``; returns skip counts."""
-        skips = SkipCounter()
-        for j in range(self.local_batch):
-            g = self.offset + j
-            rng = np.random.default_rng((self.seed, k, g))
-            index = self.position_index(k * self.global_batch + g)
-            for _ in range(self.cfg.max_tries):
-                got = self.prepare(index, rng, skips)
-                if got is not None:
-                    break
-                index = int(rng.integers(len(self.dataset)))
-            else:
-                raise RuntimeError(f"batch {k}: {self.cfg.max_tries} draws found no usable image; "
-                                   f"{skips.report()}")
-            write_example(*got, index, out, j)
-        return dict(skips.counts)
-
-    def batch(self, k: int) -> tuple[dict[str, np.ndarray], dict[str, int]]:
-        """Batch ``k`` as fresh arrays, and its skip counts."""
-        out = {name: np.zeros(shape, dtype) for name, (shape, dtype) in self.spec().items()}
-        return out, self.fill(k, out)
+    def write(self, example: tuple[Sample, float, np.ndarray], index: int, out: Mapping[str, np.ndarray],
+              j: int) -> None:
+        write_example(*example, index, out, j)
 
 
 def model_inputs(batch: Mapping[str, Any]) -> dict[str, Any]:
@@ -547,6 +603,6 @@ class Prefetcher:
             pass
 
 
-__all__ = ["ExampleConfig", "GSMRBatches", "MODEL_KEYS", "Prefetcher", "example_spec",
-           "fit_to_size", "model_inputs", "merge_skips", "pick_target_instance",
+__all__ = ["ExampleConfig", "GSMRBatches", "RandomAccessBatches", "MODEL_KEYS", "Prefetcher", "example_spec",
+           "data_config_from_dict", "fit_to_size", "model_inputs", "merge_skips", "pick_target_instance",
            "subset_instances", "target_category_instances"]
