@@ -7,7 +7,8 @@ mask head (positives only in training), grasp head. Everything up to the mask he
 :class:`~jaxtog.models.detector.MaskDetector`; this file adds the fusion (the
 ``features`` hook), the grasp loss and the grasp output.
 
-Choices (where paper and public code differ, see ``/work/shared/REFERENCE.md``):
+Choices (where the paper and its public code, valerija-h/grasping_siamese_mask_rcnn,
+differ):
 
 * Box regression is class-specific over K = 2 classes (Mask R-CNN form); the loss and
   decoding use the target class (channel 1). Mask and grasp outputs likewise.
@@ -108,9 +109,10 @@ def tiny_config(**overrides) -> GSMRConfig:
 class GSMRCNN(MaskDetector):
     """GSMR-CNN. ``__call__(batch, train)`` -> ``(losses, aux)``; ``detect(scene, target)``.
 
-    Batch keys (GSMR_CONTRACT.md): ``scene``, ``target``, ``gt_boxes``, ``gt_masks``,
-    ``gt_valid``, ``gt_grasps [B, I, G, 5]``, ``gt_grasp_valid [B, I, G]``. Losses
-    rpn_class, rpn_box, class, box, mask, grasp and ``total``.
+    Batch keys (the batch dict of :mod:`jaxtog.data.pipeline`'s docstring): ``scene``,
+    ``target``, ``gt_boxes``, ``gt_masks``, ``gt_valid``, ``gt_grasps [B, I, G, 5]``,
+    ``gt_grasp_valid [B, I, G]``. Losses rpn_class, rpn_box, class, box, mask, grasp and
+    ``total``.
     """
 
     config: GSMRConfig
