@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -46,7 +45,7 @@ import numpy as np
 from pycocotools.cocoeval import COCOeval
 
 from eval import gsmr
-from jaxtog.data.io import DatasetError
+from jaxtog.data.io import DatasetError, read_json
 from jaxtog.data.ocid import OCIDGrasp
 from jaxtog.metrics.coco import build_coco
 from jaxtog.splits import resolve_split_file
@@ -67,10 +66,7 @@ def read_composite(root: str | Path, class_names: Sequence[str] | None = None) -
     path = Path(root) / COMPOSITE_FILE
     if not path.is_file():
         return None
-    try:
-        meta = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    meta = read_json(path)
     if not isinstance(meta, dict):
         raise DatasetError(f"{path}: expected a JSON object, got {type(meta).__name__}")
     cats = meta.get("categories", [])

@@ -191,5 +191,10 @@ def test_cli_writes_the_composite_json_and_refuses_its_own_test_set(composites, 
         assert ev.main(["--workdir", str(own), "--data", str(root), "--no-progress"] + mode) == 2
         err = capsys.readouterr().err
         assert "composite.json says test_only" in err and "refusing" in err
+    broken = tmp_path / "broken"
+    shutil.copytree(root, broken)
+    (broken / "composite.json").write_text("{not json")
+    assert ev.main(["--workdir", str(wd), "--data", str(broken), "--detection-only"]) == 2
+    assert f"{broken / 'composite.json'}: not valid JSON" in capsys.readouterr().err
     with pytest.raises(SystemExit):                        # Tables I/II need --split
         ev.parse_args(["--workdir", str(wd)])
