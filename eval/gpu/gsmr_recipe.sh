@@ -7,13 +7,14 @@
 #       set (seed 1, 200 scenes); trains `quick` image-wise with SGD (the paper's recipe) and
 #       with AdamW for AB_STEPS steps each, from the same init and data order (the same
 #       schedule as a TOTAL_STEPS run, so the winner continues it exactly), and evaluates
-#       both on the SELECTION set (never the test set) at score 0.05 (and 0.9 with AB_EVAL_09=1);
-#       with AB_TEST=1 also on the test set at 0.9 and 0.05 (the headline is the recipe the
+#       both on the SELECTION set (never the test set), AP at score 0.9 and 0.05 from one
+#       prediction; with AB_TEST=1 also on the test set (the headline is the recipe the
 #       selection set picks; the other's test figure is an ablation).
 #   bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
 #       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore), then
 #       Tables I/II on the TEST set at the protocol threshold (0.9) and at 0.05, and the
-#       simulated Table III (its grasps executed in MJX).
+#       simulated Table III (its grasps executed in MJX), and the real-object composite AP
+#       when /tmp/UMD_i exists (eval/gpu/composite.sh).
 # RECIPE is sgd or adamw. Evaluation JSONs and logs go to $OUT (or ./gpu_out).
 set -uo pipefail
 MODE=${1:-ab}
@@ -32,9 +33,9 @@ recipe_args() {   # the two recipes compared; everything else is the `quick` con
   esac
 }
 
-evaluate() {   # WORKDIR DATA NAME THRESHOLD [MAX_IMAGES]
-  python -m eval.gsmr --workdir "$1" --split image --data "$2" --test-split all_0 --score-threshold "$4" \
-      ${5:+--max-images $5} --out "$OUT/$3" --no-progress 2>&1 | quiet | grep -E "^(box|mask) |Table|queries|model:" | head -12
+evaluate() {   # WORKDIR DATA NAME: Tables I/II at the protocol threshold (0.9) and at 0.05, one prediction
+  python -m eval.gsmr --workdir "$1" --split image --data "$2" --test-split all_0 \
+      --out "$OUT/$3" --no-progress 2>&1 | quiet | grep -E "^(box|mask) |Table|queries|model:|threshold"
 }
 
 if [ "$MODE" = ab ]; then
@@ -61,12 +62,9 @@ print(f"{sys.argv[1]}: step {r['step']}, loss {r['loss']:.4f}, {r.get('images_pe
       "loss at steps " + ", ".join(f"{x['step']}: {x['loss']:.3f}" for x in rows[::max(len(rows) // 6, 1)]))
 EOF
     stamp "trained $R"
-    evaluate $WD $SEL "sel_${R}_005" 0.05     # (0.9 too, when the call has time: AB_EVAL_09=1)
-    [ -n "${AB_EVAL_09:-}" ] && evaluate $WD $SEL "sel_${R}_09" 0.9
-    if [ -n "${AB_TEST:-}" ]; then             # the test set too, in case no later call comes
-      evaluate $WD $TEST "test_${R}_step${AB}_09" 0.9
-      evaluate $WD $TEST "test_${R}_step${AB}_005" 0.05
-    fi
+    evaluate $WD $SEL "sel_${R}"
+    # the test set too, in case no later call comes
+    [ -n "${AB_TEST:-}" ] && evaluate $WD $TEST "test_${R}_step${AB}"
     stamp "evaluated $R"
   done
 else
@@ -76,10 +74,11 @@ else
       $(recipe_args $R) --set train.max_train_seconds="$MAXS" --no-progress 2>&1 | quiet | tail -4
   cp $WD/metrics.jsonl "$OUT/metrics_$R.jsonl"
   stamp trained
-  evaluate $WD $TEST "test_${R}_09" 0.9
-  evaluate $WD $TEST "test_${R}_005" 0.05
+  evaluate $WD $TEST "test_${R}"
   stamp evaluated
   python -m eval.sim_trials --grasps gsmr --workdir $WD --data $TEST --trials 400 --score-threshold 0.5 \
       --cpu-procs 16 --cross-check 100 --out "$OUT/table3" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -30
   stamp "table III"
+  # real-object composites (carry .data/umd_i.tgz and unpack it to /tmp first; see eval/gpu/composite.sh)
+  [ -d /tmp/UMD_i ] && bash eval/gpu/composite.sh $WD /tmp/UMD_i 200 0 2>&1 | tail -40 && stamp composites
 fi
