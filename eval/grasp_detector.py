@@ -31,6 +31,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from eval.segmenter import USER_ERRORS, report, workdir_dataset
+from jaxtog import cli
 from jaxtog.data.detection_batches import FORMATS
 from jaxtog.metrics.grasp import grasp_success
 from jaxtog.ostog_models import GraspDetectorPredictor
@@ -107,8 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         reader, desc = dataset(tg.GRASP_DETECTOR, {**ds, "format": fmt}, Path(root), "validation", args.split)
         pred = GraspDetectorPredictor.from_workdir(args.workdir, args.step)
     except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.report_user_error(e)
     print(f"grasp detector {args.workdir} (step {pred.step}) on {desc}")
     summary = evaluate(pred, reader, args.max_images, log_every=100)
     summary.update(workdir=str(args.workdir), step=pred.step, data=desc, format=fmt)

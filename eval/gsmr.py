@@ -60,6 +60,7 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from jaxtog import workdir as workdirs
+from jaxtog.cli import run_main
 from jaxtog.configs import ConfigError
 from jaxtog.data.io import DatasetError
 from jaxtog.data.ocid import OCIDGrasp
@@ -559,13 +560,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(argv)
-    try:
-        run(args)
-    except (ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_main(run, parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from jaxtog import matcher_protocol as mp
+from jaxtog.cli import USER_ERRORS, report_user_error
 from jaxtog import workdir as workdirs
 from train import matcher as tm
 
@@ -37,9 +38,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         results = evaluate_workdir(args.workdir, args.umd)
-    except tm.USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as e:
+        return report_user_error(e)
     print(mp.format_table(results, f"{args.workdir}: one-shot matching accuracy (%)"))
     out = Path(args.out) if args.out else Path(args.workdir) / "eval_results.json"
     mp.write_results(out, results)

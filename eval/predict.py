@@ -139,16 +139,8 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from jaxtog import workdir as workdirs
-    from jaxtog.configs import ConfigError
-    from jaxtog.data.io import DatasetError
-    args = parse_args(argv)
-    try:
-        run(args)
-    except (ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    from jaxtog.cli import run_main
+    return run_main(run, parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -38,6 +38,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from eval.gsmr import CompactEntry
+from jaxtog import cli
 from jaxtog import workdir as workdirs
 from jaxtog.configs import ConfigError
 from jaxtog.data.io import DatasetError
@@ -46,7 +47,8 @@ from jaxtog.ostog_models import SegmenterPredictor
 
 AP_SCORE_FLOOR = 0.05
 PAPER_OCID = {"mask_iou": 93.0}          # OS-TOG Table III, OCID
-USER_ERRORS = (ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError, ValueError)
+# a bad model section in a workdir config.json surfaces as a ValueError from the config class
+USER_ERRORS = (*cli.USER_ERRORS, ValueError)
 
 
 # ----------------------------------------------------------------------- metric
@@ -177,8 +179,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         reader, desc = dataset(ts.SEGMENTER, {"format": "ocid"}, Path(root), "validation", args.split)
         pred = SegmenterPredictor.from_workdir(args.workdir, args.step, score_threshold=AP_SCORE_FLOOR)
     except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.report_user_error(e)
     print(f"segmenter {args.workdir} (step {pred.step}) on {desc}")
     summary = evaluate(pred, reader, args.score_threshold, args.match_iou, args.max_images, log_every=100)
     summary.update(workdir=str(args.workdir), step=pred.step, data=desc)

@@ -33,6 +33,7 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 
 from jaxtog import configs
+from jaxtog.cli import USER_ERRORS, report_user_error
 from jaxtog import workdir as workdirs
 from jaxtog.data.detection_batches import DetectionExampleConfig, detect_format, model_inputs, open_dataset
 from jaxtog.data.io import DatasetError
@@ -42,7 +43,6 @@ from train import loop
 CONFIG_DIR = Path(__file__).parent / "configs"
 CONFIG_NAMES = ("default", "tiny")
 # What a command-line user can get wrong (train.gsmr's too): one line `error: ...`, exit status 2.
-USER_ERRORS = (configs.ConfigError, DatasetError, workdirs.WorkdirError, FileNotFoundError)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,8 +229,7 @@ def run_and_report(run: Callable[[], loop.TrainResult], workdir: Path, evaluate:
         print(f"\nERROR: {e}", file=sys.stderr)
         return 1
     except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return report_user_error(e)
     m = res.last_metrics
     loss = f"loss {m['loss']:.4f}" if "loss" in m else "no loss logged"
     rate = f"; {res.images_per_s:.1f} images/s" if res.images_per_s else ""      # none when nothing trained
@@ -268,8 +267,7 @@ def main(det: Detector, argv: Sequence[str] | None = None) -> int:
         config, name, demo = build_config(det, args)
         loop.check_train_config(config)
     except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return report_user_error(e)
     workdir = Path(args.workdir or f"runs/{det.family}_{'demo' if demo else Path(name).stem}")
     if demo:
         print(f"No GPU found: running a short DEMONSTRATION (tiny {det.title}, {config['train']['steps']} "

@@ -43,7 +43,8 @@ from jaxtog.data.pipeline import ExampleConfig, GSMRBatches, model_inputs
 from jaxtog.data.targets import TargetIndex
 from jaxtog.predict import model_config_from
 from train import loop
-from train.detection import USER_ERRORS, add_common_flags, apply_common_flags, model_fns, run_and_report
+from jaxtog.cli import USER_ERRORS, report_user_error
+from train.detection import add_common_flags, apply_common_flags, model_fns, run_and_report
 
 CONFIG_NAMES = ("paper", "quick", "tiny")
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -198,8 +199,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config, name, demo = build_config(args)
         loop.check_train_config(config)
     except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return report_user_error(e)
     split = config["dataset"].get("split", "image")
     workdir = Path(args.workdir or f"runs/gsmr_{'demo' if demo else Path(name).stem}_{split}")
     if demo:

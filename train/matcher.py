@@ -54,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtog import configs
+from jaxtog.cli import USER_ERRORS, report_user_error
 from jaxtog import matcher_protocol as em
 from jaxtog import workdir as workdirs
 from jaxtog.data import io
@@ -71,7 +72,6 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 DEFAULT_UMD = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "UMD_i"
 REFERENCE = REFERENCE_COLLECTION      # the extra collection holding the frozen reference stream
 # What a command-line user can get wrong; main() prints these as one line and exits 2.
-USER_ERRORS = (configs.ConfigError, io.DatasetError, workdirs.WorkdirError, FileNotFoundError)
 
 
 # ============================================================================ config
@@ -541,8 +541,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"\nERROR: {e}", file=sys.stderr)
         return 1
     except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return report_user_error(e)
     return 0
 
 
