@@ -10,7 +10,6 @@ a resumed run loads the step the first run compiled instead of compiling it agai
 """
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 from pathlib import Path
@@ -24,7 +23,7 @@ from jaxtog import workdir as workdirs
 from train import gsmr, loop
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_data_pipeline import ToyScenes  # noqa: E402
+from test_data_pipeline import write_toy_ocid  # noqa: E402
 
 # The tiny config made smaller still: nothing here needs it to learn, only to run.
 FAST = ["--config", "tiny", "--no-progress", "--batch-size", "1",
@@ -35,18 +34,7 @@ FAST = ["--config", "tiny", "--no-progress", "--batch-size", "1",
 
 
 def _write_dataset(root: Path) -> Path:
-    from jaxtog.data.ocid import write_class_names, write_ocid_image
-    ds = ToyScenes(4, h=64, w=80, k=2)
-    write_class_names(root, ["background", "red", "green", "blue"])
-    for i in range(len(ds)):
-        s = ds[i]
-        inst = np.zeros(s.image.shape[:2], np.int32)
-        for j in range(s.num_instances):
-            inst[s.masks[j]] = j + 1
-        write_ocid_image(root, f"seq{i}", f"img{i}.png", s.image, inst, [int(c) for c in s.category_ids],
-                         grasps={j + 1: s.grasps[j][s.grasp_valid[j]] for j in range(s.num_instances)},
-                         split="training_0")
-    return root
+    return write_toy_ocid(root, scenes=4, k=2)
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -298,3 +300,26 @@ def test_prefetcher_reports_worker_errors():
         assert next(pf)[1]["x"].tolist() == [0, 0]
         with pytest.raises(RuntimeError, match="bad record 1"):
             next(pf)
+
+
+def write_toy_ocid(root: Path, scenes: int = 4, k: int = 2, validation_from: int | None = None,
+                   held_out: list[int] | None = None) -> Path:
+    """:class:`ToyScenes` written in the OCID-grasp layout under ``root`` (64x80, classes
+    red/green/blue): scenes ``>= validation_from`` go to ``validation_0``, the rest to
+    ``training_0``; ``held_out`` writes ``objectwise_categories.json``. Returns ``root``."""
+    import json
+    from jaxtog.data.ocid import write_class_names, write_ocid_image
+    ds = ToyScenes(scenes, h=64, w=80, k=k)
+    write_class_names(root, ["background", "red", "green", "blue"])
+    for i in range(len(ds)):
+        s = ds[i]
+        inst = np.zeros(s.image.shape[:2], np.int32)
+        for j in range(s.num_instances):
+            inst[s.masks[j]] = j + 1
+        val = validation_from is not None and i >= validation_from
+        write_ocid_image(root, f"seq{i}", f"img{i}.png", s.image, inst, [int(c) for c in s.category_ids],
+                         grasps={j + 1: s.grasps[j][s.grasp_valid[j]] for j in range(s.num_instances)},
+                         split="validation_0" if val else "training_0")
+    if held_out is not None:
+        (root / "data_split" / "objectwise_categories.json").write_text(json.dumps({"held_out_ids": held_out}))
+    return root

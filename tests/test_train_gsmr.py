@@ -6,7 +6,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from jaxtog.configs import ConfigError
@@ -14,7 +13,7 @@ from jaxtog.data.io import DatasetError
 from train import gsmr
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_data_pipeline import ToyScenes  # noqa: E402
+from test_data_pipeline import write_toy_ocid  # noqa: E402
 
 
 # --------------------------------------------------------------------------- configs
@@ -77,18 +76,7 @@ def test_no_flags_on_a_cpu_is_the_tiny_demonstration():
 
 
 def _write_dataset(root: Path, held_out: list[int]) -> None:
-    from jaxtog.data.ocid import write_class_names, write_ocid_image
-    ds = ToyScenes(6, h=64, w=80, k=3)
-    write_class_names(root, ["background", "red", "green", "blue"])
-    for i in range(len(ds)):
-        s = ds[i]
-        inst = np.zeros(s.image.shape[:2], np.int32)
-        for j in range(s.num_instances):
-            inst[s.masks[j]] = j + 1
-        write_ocid_image(root, f"seq{i}", f"img{i}.png", s.image, inst, [int(c) for c in s.category_ids],
-                         grasps={j + 1: s.grasps[j][s.grasp_valid[j]] for j in range(s.num_instances)},
-                         split="training_0" if i < 4 else "validation_0")
-    (root / "data_split" / "objectwise_categories.json").write_text(json.dumps({"held_out_ids": held_out}))
+    write_toy_ocid(root, scenes=6, k=3, validation_from=4, held_out=held_out)
 
 
 def test_training_data_image_and_object_wise(tmp_path):
