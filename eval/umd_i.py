@@ -80,10 +80,14 @@ TUNED_ON_UMD_I = {
                      bilateral_compat=5.0, dilation=2),
 }
 
-# Tuned on synthetic reference/target crops only (eval.tune_affcorrs; the command and data
-# are in its docstring): --set items on the affcorrs preset, and the classical extractor's
-# keyword arguments.
-SYNTHETIC_TUNED = {"classical": {"set": [], "extractor": {}}}
+# Tuned on synthetic reference/target crops only, never on UMD_i:
+#   python -m sim.make_dataset --out /tmp/syn_tune --scenes 40 --seed 5
+#   python -m eval.tune_affcorrs --data /tmp/syn_tune      (gt protocol, k-means seed 0)
+# 142 crops of 24 categories, 174 intra / 192 inter pairs; objective (mean of intra and
+# inter IoU) 0.606 untuned -> 0.734 (2-core CPU dev machine, 2026-12-17, 1734 s). --set
+# items on the affcorrs preset, and the classical extractor's keyword arguments.
+SYNTHETIC_TUNED = {"classical": {"set": ["crf.gauss_compat=10.0", "crf.bilateral_compat=6.25"],
+                                 "extractor": {"coord_weight": 0.5, "colour_weight": 0.25, "shape_weight": 1.0}}}
 
 PRESETS = ("affcorrs", "synthetic_tuned", "tuned")
 
