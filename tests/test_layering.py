@@ -149,8 +149,6 @@ def test_the_walker_sees_deferred_and_relative_imports(tmp_path):
 # are tolerated, and only while they exist: once one is fixed, test_known_cycles_still_exist
 # fails until its entry is removed, so the list can only shrink.
 KNOWN_CYCLES = {
-    ("jaxtog.models.classical_features", "jaxtog.models.extractors"):
-        "classical_features.py: import register, resize_masks from jaxtog.models.extractor_base",
     ("eval.gsmr", "eval.gsmr_composite"):
         "eval.gsmr defers `from eval import gsmr_composite` (--detection-only), which imports eval.gsmr's "
         "run helpers (EvalRun, predict_queries, write_outputs ...): move those into a module both import",

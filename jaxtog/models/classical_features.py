@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtog.models.extractors import resize_masks, register
+from jaxtog.models.extractor_base import register, resize_masks
 from jaxtog.models.kmeans import l2_normalize
 
 

@@ -30,6 +30,10 @@ import numpy as np
 
 from jaxtog.models.extractor_base import _REGISTRY, Extractor, extractor_names, register, resize_masks  # noqa: F401
 from jaxtog.models.kmeans import l2_normalize
+# Imported for its @register("classical") side effect: every extractor is known once this
+# module is.
+from jaxtog.models import classical_features  # noqa: F401
+
 
 def make_extractor(name: str, **kwargs) -> Extractor:
     """Build a registered extractor; unknown names raise naming the known ones."""
@@ -240,10 +244,3 @@ class BackboneExtractor:
 @register("backbone")
 def _make_backbone(**kwargs) -> BackboneExtractor:
     return BackboneExtractor(**kwargs)
-
-
-# Imported for its @register("classical") side effect. Last, because classical_features
-# still imports register / resize_masks from this module (re-exported from
-# extractor_base); once it imports them from jaxtog.models.extractor_base this import can
-# join the others at the top.
-from jaxtog.models import classical_features  # noqa: E402,F401
