@@ -41,7 +41,7 @@ from eval.affordance_transfer import (apply_empty_part_rule, benchmark_pairs, pa
                                       run_rows, subsample)
 from eval.umd_i import build_config
 from jaxtog.affordances import NUM_AFFORDANCES, UMD_AFFORDANCES
-from jaxtog.data.io import DatasetError, read_bytes, read_label_image
+from jaxtog.data.io import DatasetError, read_json, read_label_image
 from jaxtog.data.ocid import OCIDGrasp
 from jaxtog.data.schema import Sample, masks_to_boxes
 from jaxtog.data.umd_i import affordance_classes, class_affordances_from_labels
@@ -126,7 +126,7 @@ def synthetic_crops(root: str | Path, margin: float = 1.3, min_area: int = 400,
 def _instance_seeds(path: Path) -> dict[int, int]:
     """Scene JSON -> {instance id: instance seed} (the pool instance it was built from)."""
     try:
-        return {int(o["instance_id"]): int(o["seed"]) for o in json.loads(read_bytes(path, "scene file"))["objects"]}
+        return {int(o["instance_id"]): int(o["seed"]) for o in read_json(path, "scene file")["objects"]}
     except (ValueError, KeyError, TypeError) as e:
         raise DatasetError(f"{path}: cannot read the objects' instance_id/seed ({e})") from None
 
