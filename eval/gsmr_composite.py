@@ -11,14 +11,14 @@ Protocol (issue 15, "Real object appearance"):
 * test images: ``data_split/test_0.txt`` (``--test-split`` overrides);
 * categories: every id of ``class_names.txt``;
 * one query per (image, category present): the target is the category's largest instance
-  cut from the same scene (:func:`eval.gsmr.make_queries`, the model's target size and
+  cut from the same scene (:func:`eval.gsmr_engine.make_queries`, the model's target size and
   background), the ground truth every instance of that category; no category is skipped
   for missing grasps (composites have none);
 * metrics: COCO box and mask AP / AP50 / AP75 (no grasp accuracy: ``"grasps": "none"``).
   The model runs once at score 0.05 (``max_detections`` as configured); every figure is
   given at 0.05, as COCO AP is usually reported (``coco``; **the goal: box AP50 >= 50**)
   and at the protocol's 0.9 (``protocol``; ``--score-threshold`` overrides), the second by
-  dropping the detections below it (:func:`eval.gsmr.above_threshold`);
+  dropping the detections below it (:func:`eval.gsmr_engine.above_threshold`);
 * groups, from ``DIR/composite.json``'s ``categories[*].in_synthetic``: ``all``,
   ``in_synthetic`` (categories the synthetic world also has) and ``not_in_synthetic``;
   without that file ``all`` only. A group's AP is COCO's: the mean over its categories'
@@ -44,7 +44,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from pycocotools.cocoeval import COCOeval
 
-from eval import gsmr
+from eval import gsmr_engine as engine
 from jaxtog.data.io import DatasetError, read_json
 from jaxtog.data.ocid import OCIDGrasp
 from jaxtog.metrics.coco import build_coco
@@ -148,7 +148,7 @@ def group_metrics(ground_truth: Sequence[Any], detections: Sequence[Any], groups
     return out
 
 
-def composite_summary(run: gsmr.EvalRun, groups: Mapping[str, Sequence[int]], names: Sequence[str],
+def composite_summary(run: engine.EvalRun, groups: Mapping[str, Sequence[int]], names: Sequence[str],
                       thresholds: Mapping[str, float]) -> dict[str, dict[str, Any]]:
     """``groups`` JSON: per group its queries, categories and, per threshold label
     (``coco``, ``protocol``), :func:`group_metrics`."""
@@ -157,7 +157,7 @@ def composite_summary(run: gsmr.EvalRun, groups: Mapping[str, Sequence[int]], na
                "categories": {names[c]: {"id": c, "num_queries": cat_of.count(c)} for c in cats}}
            for g, cats in groups.items()}
     for label, thr in thresholds.items():
-        metrics = group_metrics(run.ground_truth, gsmr.above_threshold(run.detections, thr), groups, names)
+        metrics = group_metrics(run.ground_truth, engine.above_threshold(run.detections, thr), groups, names)
         for g in groups:
             out[g][label] = metrics[g]
     return out
@@ -169,8 +169,8 @@ def format_groups(summary: Mapping[str, Any]) -> str:
     per-category AP50 at both thresholds."""
     th = summary["thresholds"]
     groups = summary["groups"]
-    labels = (("coco", gsmr.threshold_label(th["coco"], False)),
-              ("protocol", gsmr.threshold_label(th["protocol"], True, "image")))
+    labels = (("coco", engine.threshold_label(th["coco"], False)),
+              ("protocol", engine.threshold_label(th["protocol"], True, "image")))
     cols = [f"{kind} {s}" for kind, _ in IOU_TYPES for s in STATS]
     lines = []
     for label, words in labels:
@@ -178,7 +178,7 @@ def format_groups(summary: Mapping[str, Any]) -> str:
                   f"{'group':<17} {'queries':>7} " + " ".join(f"{c:>9}" for c in cols)]
         for g, r in groups.items():
             vals = [r[label][key][s] for _, key in IOU_TYPES for s in STATS]
-            lines.append(f"{g:<17} {r['num_queries']:7d} " + " ".join(f"{gsmr._pct(v):>9}" for v in vals))
+            lines.append(f"{g:<17} {r['num_queries']:7d} " + " ".join(f"{engine.percent(v):>9}" for v in vals))
         lines.append("")
     lo, hi = f"{th['coco']:g}", f"{th['protocol']:g}"
     lines += [f"AP50 per category (%), score >= {lo} | >= {hi}:",
@@ -193,7 +193,7 @@ def format_groups(summary: Mapping[str, Any]) -> str:
         syn = "yes" if name in inside else "no" if name in outside else "?"
         vals = [every[label]["per_category_AP50"][key].get(name, -1) for label in ("coco", "protocol")
                 for _, key in IOU_TYPES]
-        lines.append(f"{name:<17} {syn:>9} {c['num_queries']:7d} " + " ".join(f"{gsmr._pct(v):>9}" for v in vals))
+        lines.append(f"{name:<17} {syn:>9} {c['num_queries']:7d} " + " ".join(f"{engine.percent(v):>9}" for v in vals))
     return "\n".join(lines)
 
 
@@ -201,21 +201,21 @@ def goal_line(summary: Mapping[str, Any]) -> str:
     v = summary["groups"]["all"]["coco"]["bbox"]["AP50"]
     verdict = "met" if v >= GOAL_BOX_AP50 else "MISSED"
     return (f"goal (issue 15): box AP50 >= {100 * GOAL_BOX_AP50:.0f} at score >= {summary['thresholds']['coco']:g}, "
-            f"all categories: {gsmr._pct(v).strip()} -- {verdict}")
+            f"all categories: {engine.percent(v).strip()} -- {verdict}")
 
 
 # ----------------------------------------------------------------------- the run
 def evaluate(predictor: Any, reader: Any, meta: Mapping[str, Any] | None, *, score_threshold: float,
              max_images: int | None = None, batch_size: int = 16, workers: int = 4, num_examples: int = 6,
-             background: str = "mean", progress: bool = True) -> tuple[dict[str, Any], gsmr.EvalRun]:
+             background: str = "mean", progress: bool = True) -> tuple[dict[str, Any], engine.EvalRun]:
     """The detection-only protocol (module doc) on ``reader``; ``(summary, EvalRun)``.
     The predictor must cut at <= min(0.05, ``score_threshold``)."""
     predicted_at = float(predictor.config.detection_score_threshold)
-    thresholds = {"coco": gsmr.COCO_SCORE_THRESHOLD, "protocol": float(score_threshold)}
-    gsmr.check_thresholds(predicted_at, thresholds.values())
+    thresholds = {"coco": engine.COCO_SCORE_THRESHOLD, "protocol": float(score_threshold)}
+    engine.check_thresholds(predicted_at, thresholds.values())
     names = reader.class_names
     groups = category_groups(names, meta)
-    run = gsmr.predict_queries(predictor, reader, groups["all"], max_images=max_images, batch_size=batch_size,
+    run = engine.predict_queries(predictor, reader, groups["all"], max_images=max_images, batch_size=batch_size,
                                workers=workers, num_examples=num_examples, background=background,
                                progress=progress, require_grasps=False)
     summary = {
@@ -228,7 +228,7 @@ def evaluate(predictor: Any, reader: Any, meta: Mapping[str, Any] | None, *, sco
                        "note": "coco: score >= 0.05, as COCO AP is usually reported; protocol: GSMR-CNN's "
                                "image-wise score threshold. One prediction; each drops the detections below it."},
         "groups": composite_summary(run, groups, names, thresholds),
-        "timing": gsmr.timing(run, batch_size),
+        "timing": engine.timing(run, batch_size),
     }
     return summary, run
 
@@ -238,8 +238,8 @@ def run(args: argparse.Namespace, cfg: Mapping[str, Any], root: Path) -> dict[st
     split_name = resolve_split_file(root, args.test_split or DEFAULT_SPLIT, "validation")
     reader = OCIDGrasp(root, split_name, load_depth=False)
     meta = read_composite(root, reader.class_names)
-    thr = args.score_threshold if args.score_threshold is not None else gsmr.PROTOCOL_SCORE_THRESHOLD["image"]
-    predictor, background = gsmr.load_predictor(args, cfg, thr)
+    thr = args.score_threshold if args.score_threshold is not None else engine.PROTOCOL_SCORE_THRESHOLD["image"]
+    predictor, background = engine.load_predictor(args, cfg, thr)
     t0 = time.perf_counter()
     summary, ev = evaluate(predictor, reader, meta, score_threshold=thr, max_images=args.max_images,
                            batch_size=args.batch_size, workers=args.workers, num_examples=args.examples,
@@ -248,7 +248,7 @@ def run(args: argparse.Namespace, cfg: Mapping[str, Any], root: Path) -> dict[st
                    composite_seed=meta.get("seed") if meta else None,
                    test_only=bool(meta.get("test_only")) if meta else None,
                    reader_report=reader.report(), total_s=time.perf_counter() - t0)
-    json_path, png = gsmr.write_outputs(args, "gsmr_composite", summary, ev.examples)
+    json_path, png = engine.write_outputs(args, "gsmr_composite", summary, ev.examples)
     print(f"GSMR-CNN detection-only evaluation: {summary['num_queries']} queries from {summary['num_images']} "
           f"images, {len(summary['groups']['all']['categories'])} categories, max {summary['max_detections']} "
           f"detections, predicted at score {summary['thresholds']['predicted_at']:g}; no grasp metrics")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from eval import gsmr as ev
+from eval import gsmr_engine as engine
 from jaxtog import splits
 from jaxtog.data.ocid import OCIDGrasp, write_class_names, write_ocid_image
 from jaxtog.data.schema import SkipCounter
@@ -96,14 +97,14 @@ def test_queries_follow_the_protocol(dataset):
     held_out = splits.evaluation_categories(reader.class_names, "object")
     assert len(held_out) == 1 and held_out[0] in (1, 2, 3)
     skips = SkipCounter()
-    qs = [q for i in range(len(reader)) for q in ev.make_queries(reader[i], i, (1, 2, 3), 32, "mean", skips)]
+    qs = [q for i in range(len(reader)) for q in engine.make_queries(reader[i], i, (1, 2, 3), 32, "mean", skips)]
     assert [(q.sample_index, q.category) for q in qs] == [(0, 1), (0, 2), (1, 1), (1, 3), (2, 2)]
-    assert skips.counts == {ev.SKIP_MISSING_GRASPS: 1}
+    assert skips.counts == {engine.SKIP_MISSING_GRASPS: 1}
     assert qs[0].target.shape == (32, 32, 3) and tuple(qs[0].target[16, 16]) == COLORS[1]
     # Two instances of one category: both are ground truth, the larger one is the target.
     s = reader[0]
     s.category_ids[:] = 1
-    two = ev.make_queries(s, 0, (1,), 32, "mean", SkipCounter())
+    two = engine.make_queries(s, 0, (1,), 32, "mean", SkipCounter())
     assert len(two) == 1 and len(two[0].gt_boxes) == 2
     assert tuple(two[0].target[16, 16]) == COLORS[2]          # the green box is larger
 

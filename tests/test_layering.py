@@ -148,11 +148,7 @@ def test_the_walker_sees_deferred_and_relative_imports(tmp_path):
 # Cycles left in files that other owners must change (each entry says how). Only these
 # are tolerated, and only while they exist: once one is fixed, test_known_cycles_still_exist
 # fails until its entry is removed, so the list can only shrink.
-KNOWN_CYCLES = {
-    ("eval.gsmr", "eval.gsmr_composite"):
-        "eval.gsmr defers `from eval import gsmr_composite` (--detection-only), which imports eval.gsmr's "
-        "run helpers (EvalRun, predict_queries, write_outputs ...): move those into a module both import",
-}
+KNOWN_CYCLES: dict[tuple[str, ...], str] = {}
 
 
 def test_no_upward_import():
