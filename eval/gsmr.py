@@ -58,8 +58,6 @@ from eval import gsmr_composite
 from eval.gsmr_engine import (COCO_SCORE_THRESHOLD, PROTOCOL_SCORE_THRESHOLD, EvalRun, above_threshold,
                               check_thresholds, config_section, load_predictor, percent, predict_queries,
                               threshold_label, timing, write_outputs)
-# re-exported: eval.segmenter (H4's file) still imports CompactEntry from here; its home is eval.gsmr_engine
-from eval.gsmr_engine import CompactEntry  # noqa: F401
 from jaxtog import workdir as workdirs
 from jaxtog.cli import run_main
 from jaxtog.configs import ConfigError

@@ -37,7 +37,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from eval.gsmr import CompactEntry
+from eval.gsmr_engine import CompactEntry
 from jaxtog import cli
 from jaxtog import workdir as workdirs
 from jaxtog.configs import ConfigError
