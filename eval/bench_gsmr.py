@@ -48,6 +48,8 @@ import numpy as np
 
 from eval.bench_components import _flops, spread
 from eval.bench_report import add_comparisons, format_table, merge_results
+from jaxtog.cli import USER_ERRORS, report_user_error
+from jaxtog.configs import ConfigError
 
 EXACT = {"gn_fused": ("model.norm_impl=fused",), "roi_f32": ("model.roi_align_impl=gather_f32",),
          "nms_packed": ("model.nms_impl=packed",), "topk_level": ("model.proposal_topk=per_level",)}
@@ -162,7 +164,7 @@ class ConfigRun:
         self.name, self.config, self.batch_size = name, config, batch_size
         self.mesh = loop.make_mesh()
         if batch_size % self.mesh.size:
-            raise SystemExit(f"--batch-size {batch_size} is not divisible by {self.mesh.size} devices")
+            raise ConfigError(f"--batch-size {batch_size} is not divisible by {self.mesh.size} devices")
         self.host_state = None          # the first variant's initial TrainState, on the host
         self.signature = None
         self.batches: dict[tuple, Any] = {}
@@ -378,7 +380,7 @@ def parse_plan(spec: str, default_config: str, defined: dict[str, tuple[str, ...
             continue
         cfg, _, name = item.rpartition(":")
         if name not in known:
-            raise SystemExit(f"--variants {item!r}: unknown variant {name!r}; known {sorted(known)} "
+            raise ConfigError(f"--variants {item!r}: unknown variant {name!r}; known {sorted(known)} "
                              "(or --define NAME=ITEM;ITEM, or @components)")
         plan.append((cfg or default_config, name, tuple(known[name])))
     if all(c == "@" for c, _, _ in plan):
@@ -391,7 +393,7 @@ def parse_defines(items: Sequence[str]) -> dict[str, tuple[str, ...]]:
     for item in items:
         name, sep, rest = item.partition("=")
         if not sep or not name or ":" in name or "," in name:
-            raise SystemExit(f"--define {item!r}: expected NAME=section.key=value[;section.key=value...]")
+            raise ConfigError(f"--define {item!r}: expected NAME=section.key=value[;section.key=value...]")
         out[name] = tuple(s for s in rest.split(";") if s)
     return out
 
@@ -492,15 +494,14 @@ def _commit() -> str:
         return "unknown"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(argv)
-    if args.table:
-        print(format_table(merge_results(args.table)))
-        return 0
+def load_plan(args: argparse.Namespace) -> tuple[list, dict[str, dict], str]:
+    """``(plan, config per name, first config name)`` of the command line; sets
+    ``args.batch_size``, ``args.profile_variants`` and ``args.detect_set``. Every config
+    is checked here (a bad ``--set`` raises ConfigError before anything is built)."""
     from train import gsmr
     plan = parse_plan(args.variants, args.config, parse_defines(args.define))
     args.profile_variants = _variant_set(args.profile_variants, args.config)
-    detect_set = _variant_set(args.detect_variants, args.config)
+    args.detect_set = _variant_set(args.detect_variants, args.config)
     base_configs = {}
     for name in dict.fromkeys(c for c, _, _ in plan if c != "@"):
         config = gsmr.load_config(name)
@@ -508,9 +509,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             gsmr.apply_override(config, item)
         if args.batch_size:
             config["train"]["batch_size"] = args.batch_size
+        gsmr.model_config(config)
         base_configs[name] = config
     first = next(c for c, _, _ in plan if c != "@")
     args.batch_size = int(base_configs[first]["train"]["batch_size"])
+    return plan, base_configs, first
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.table:
+        print(format_table(merge_results(args.table)))
+        return 0
+    try:
+        plan, base_configs, first = load_plan(args)
+    except USER_ERRORS as e:            # a bad --variants / --set / --config: one line, exit 2
+        return report_user_error(e)
+    from train import gsmr
     if args.count_only:
         out = {c: count_only(cfg, args.batch_size, [(v, ov) for cc, v, ov in plan if cc == c])
                for c, cfg in base_configs.items()}
@@ -559,7 +574,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
             continue
         result["variants"].append(res)
-        if (cfg, var) in detect_set:
+        if (cfg, var) in args.detect_set:
             ref = None
             for bf16 in (False, True) if args.detect_bf16 else (False,):
                 tag = f"{cfg}:{var} detect{' bf16' if bf16 else ''}"

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from eval import bench_gsmr, bench_report, profile_summary
+from jaxtog.configs import ConfigError
 
 
 def test_plan_orders_configs_variants_and_components():
@@ -18,10 +19,22 @@ def test_plan_orders_configs_variants_and_components():
     assert set(plan[1][2]) == {"model.norm_impl=fused", "model.roi_align_impl=gather_f32",
                                "model.nms_impl=packed", "model.proposal_topk=per_level"}
     assert bench_gsmr.parse_plan("@components", "paper", {})[0][:2] == ("paper", "base")
-    with pytest.raises(SystemExit, match="unknown variant 'fast'"):
+    with pytest.raises(ConfigError, match="unknown variant 'fast'"):
         bench_gsmr.parse_plan("base,fast", "paper", {})
-    with pytest.raises(SystemExit, match="--define"):
+    with pytest.raises(ConfigError, match="--define"):
         bench_gsmr.parse_defines(["no_items"])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--variants", "base,fast"], "error: --variants 'fast': unknown variant 'fast'"),
+    (["--define", "no_items"], "error: --define 'no_items': expected NAME="),
+    (["--config", "tiny", "--set", "model.nonexistent=1"], "error: config: unknown model settings ['nonexistent']"),
+    (["--config", "no_such_config"], "error: "),
+])
+def test_bad_command_lines_are_one_line_and_exit_2(argv, message, capsys):
+    assert bench_gsmr.main(argv + ["--count-only"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith(message), err
 
 
 def test_every_variant_is_a_valid_model_config():
