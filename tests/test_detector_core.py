@@ -16,6 +16,7 @@ import optax
 import pytest
 
 from jaxtog.models import detector as D
+from detector_helpers import train_trace
 from jaxtog.models.gsmr import GSMRCNN, GSMRConfig, compile_once, dummy_batch, init_variables, tiny_config
 from jaxtog.models.mask_rcnn import (MaskRCNN, MaskRCNNConfig, dummy_mask_rcnn_batch, init_mask_rcnn_variables,
                                      tiny_mask_rcnn_config)
@@ -57,29 +58,6 @@ def tree_fingerprint(variables) -> dict:
             "sha256": hashlib.sha256("\n".join(rows).encode()).hexdigest()}
 
 
-def sgd_trace(model, variables, batch, steps=5, lr=0.01) -> list[dict]:
-    """Every loss term and aux scalar of ``steps`` SGD steps; step i samples with
-    ``fold_in(key(3), i)``."""
-    opt = optax.sgd(lr)
-    params = variables["params"]
-    state = opt.init(params)
-
-    def step(params, state, key):
-        def loss_fn(p):
-            losses, aux = model.apply({"params": p}, batch, train=True, rngs={"sample": key})
-            return losses["total"], (losses, aux)
-        (_, (losses, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, state = opt.update(grads, state, params)
-        return optax.apply_updates(params, updates), state, {**losses, **aux}
-
-    fn = compile_once(step, params, state, jax.random.key(0))
-    rows = []
-    for i in range(steps):
-        params, state, terms = fn(params, state, jax.random.fold_in(jax.random.key(3), i))
-        rows.append({k: float(v) for k, v in terms.items()})
-    return rows
-
-
 def assert_trace(rows, names, expected):
     got = np.asarray([[r[n] for n in names] for r in rows])
     np.testing.assert_allclose(got, np.asarray(expected), rtol=1e-6, atol=1e-7,
@@ -95,7 +73,7 @@ def test_gsmr_tree_and_loss_trace_are_the_original_ones():
     assert fp["abs_sum"] == pytest.approx(GSMR_TREE["abs_sum"], rel=1e-9)          # same initial values
     assert sorted(variables["params"]) == ["backbone", "box_head", "fpn", "fusion", "grasp_head", "mask_head",
                                            "rpn_head"]
-    assert_trace(sgd_trace(GSMRCNN(cfg), variables, dummy_batch(cfg, 2, 0)), GSMR_TERMS, GSMR_TRACE)
+    assert_trace(train_trace(GSMRCNN(cfg), variables, dummy_batch(cfg, 2, 0), optax.sgd(0.01), 5), GSMR_TERMS, GSMR_TRACE)
 
 
 @pytest.mark.slow
@@ -118,7 +96,7 @@ def test_mask_rcnn_tree_and_loss_trace_are_the_original_ones():
     fp = tree_fingerprint(variables)
     assert {k: fp[k] for k in ("count", "size", "sha256")} == {k: MASK_TREE[k] for k in ("count", "size", "sha256")}
     assert fp["abs_sum"] == pytest.approx(MASK_TREE["abs_sum"], rel=1e-9)
-    assert_trace(sgd_trace(MaskRCNN(cfg), variables, dummy_mask_rcnn_batch(cfg, 2)), MASK_TERMS, MASK_TRACE)
+    assert_trace(train_trace(MaskRCNN(cfg), variables, dummy_mask_rcnn_batch(cfg, 2), optax.sgd(0.01), 5), MASK_TERMS, MASK_TRACE)
 
 
 # ------------------------------------------------------------------ the core's shape

@@ -7,6 +7,7 @@ import numpy as np
 import optax
 import pytest
 
+from detector_helpers import train_trace
 from jaxtog.models.gsmr import GSMRCNN, compile_once, dummy_batch, init_variables, tiny_config
 
 STEPS = 16
@@ -43,31 +44,14 @@ def test_init_variables_match_full_init(setup):
 
 def test_training_steps_lower_the_loss(setup):
     cfg, model, variables, batch = setup
-    opt = optax.adam(1e-3)
-    params = variables["params"]
-    state = opt.init(params)
-
-    def step(params, state, key):
-        def loss_fn(p):
-            losses, aux = model.apply({"params": p}, batch, train=True, rngs={"sample": key})
-            return losses["total"], (losses, aux)
-        (_, (losses, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, state = opt.update(grads, state, params)
-        return optax.apply_updates(params, updates), state, losses, aux
-
-    key = jax.random.key(3)
-    fn = compile_once(step, params, state, key)
-    history = []
-    for i in range(STEPS):
-        params, state, losses, aux = fn(params, state, key)
-        losses = {k: float(v) for k, v in losses.items()}
-        assert all(np.isfinite(v) for v in losses.values()), losses
-        history.append(losses)
+    history = train_trace(model, variables, batch, optax.adam(1e-3), STEPS)
+    for row in history:
+        assert all(np.isfinite(v) for v in row.values()), row
     first, last = history[0], history[-1]
     w = cfg.loss_weights
     np.testing.assert_allclose(first["total"], sum(w[k] * first[k] for k in w), rtol=1e-5)
     assert first["mask"] > 0 and first["grasp"] > 0 and first["rpn_class"] > 0
-    assert float(aux["num_pos_rois"]) >= 1                   # GT boxes are always candidates
+    assert last["num_pos_rois"] >= 1                   # GT boxes are always candidates
     assert last["total"] < 0.75 * first["total"], [h["total"] for h in history]
     for k in ("rpn_class", "rpn_box", "class", "mask", "grasp"):
         assert last[k] < first[k], (k, [h[k] for h in history])
