@@ -292,36 +292,19 @@ def _warm_compile(init_fn, tx, sched, loss_fn, run: ConfigRun, batch) -> dict[st
             "new_cache_entries": (cache_entries() or 0) - (n0 or 0)}
 
 
-F32_LAYERS = ("cls", "box", "grasp")          # the heads' float32 output layers (jaxtog.models.heads)
-
-
-def inference_params(params: Any, dtype) -> Any:
-    """``params`` with every conv / dense ``kernel`` and ``bias`` that Flax casts to the
-    compute ``dtype`` on each call cast once here (the same values the layers compute
-    with, so ``detect`` is unchanged); norm parameters and the float32 output layers
-    stay float32."""
-    import jax
-
-    def cast(path, a):
-        names = [getattr(k, "key", str(k)) for k in path]
-        keep = (names[-1] not in ("kernel", "bias") or any(n in F32_LAYERS for n in names[-2:-1])
-                or names[-2] == "gn" or names[-2].startswith("norm"))
-        return a if keep or a.dtype != np.float32 else a.astype(dtype)
-
-    return jax.tree_util.tree_map_with_path(cast, params)
-
-
 def bench_detect(mcfg, state, iters: int, bf16_params: bool = False, profile: tuple[str, str] | None = None
                  ) -> tuple[dict[str, Any], Any]:
     """Batch-1 ``detect`` latency (jitted; median of synchronised calls) of the state's
     parameters, as float32 masters (what the predictor passes) or with the compute-dtype
-    casts done once (:func:`inference_params`)."""
+    casts done once (:func:`jaxtog.predict.cast_params_for_inference`, the predictor's
+    ``cast_params=True``; equal to bf16 rounding, not bitwise)."""
     import jax
     from jaxtog.models.gsmr import GSMRCNN, dummy_batch
     model = GSMRCNN(mcfg)
     variables = jax.device_put(jax.device_get(state.variables()), jax.devices()[0])
     if bf16_params:
-        variables = {**variables, "params": inference_params(variables["params"], mcfg.compute_dtype)}
+        from jaxtog.predict import cast_params_for_inference
+        variables = {**variables, "params": cast_params_for_inference(variables["params"], mcfg.compute_dtype)}
     b = dummy_batch(mcfg, 1, 1)
     scene, target = jax.device_put(b["scene"]), jax.device_put(b["target"])
     t0 = time.perf_counter()

@@ -209,6 +209,27 @@ def model_config_from(config: Mapping[str, Any], where: str = "config", cls: typ
 
 
 # ----------------------------------------------------------------------- predictor
+F32_LAYERS = ("cls", "box", "grasp")          # the heads' float32 output layers (jaxtog.models.heads)
+
+
+def cast_params_for_inference(params: Any, dtype: Any) -> Any:
+    """``params`` with every conv / dense ``kernel`` and ``bias`` that Flax casts to the
+    compute ``dtype`` on each call cast once here, so a call skips the casts and the
+    weights take half the memory. Norm parameters and the float32 output layers
+    (:data:`F32_LAYERS`) stay float32.
+
+    Not bit-identical: with float32 masters XLA may keep the cast-inside-jit weights at
+    float32 precision (``xla_allow_excess_precision``), so ``detect`` moves by bf16
+    rounding (boxes ~0.3 % on the tiny model, tests/test_predict.py)."""
+    def cast(path, a):
+        names = [getattr(k, "key", str(k)) for k in path]
+        keep = (names[-1] not in ("kernel", "bias") or any(n in F32_LAYERS for n in names[-2:-1])
+                or names[-2] == "gn" or names[-2].startswith("norm"))
+        return a if keep or a.dtype != np.float32 else a.astype(dtype)
+
+    return jax.tree_util.tree_map_with_path(cast, params)
+
+
 _map_jit = jax.jit(map_detections, static_argnames=("height", "width", "threshold", "with_logits", "pack"))
 _DETECT_CACHE: dict[Any, Any] = {}
 
@@ -238,15 +259,22 @@ class GSMRPredictor:
         :meth:`jaxtog.models.gsmr.GSMRCNN.detect` (the default, ``GSMRCNN(config)``).
       score_threshold: overrides ``config.detection_score_threshold``.
       target_background: fill of the target's padding, "mean" (training default) or "zero".
+      cast_params: cast the GSMR-CNN layers' weights to the compute dtype once
+        (:func:`cast_params_for_inference`: no per-call casts, outputs equal to bf16
+        rounding, not bitwise). Off by default until the GPU latency gain is measured
+        (``eval.bench_gsmr --detect-bf16``).
     """
 
     def __init__(self, config: Any, variables: Mapping[str, Any], model: Any = None,
-                 score_threshold: float | None = None, target_background: str = "mean"):
+                 score_threshold: float | None = None, target_background: str = "mean",
+                 cast_params: bool = False):
         if score_threshold is not None:
             config = config.replace(detection_score_threshold=float(score_threshold))
         if model is None:
             from jaxtog.models.gsmr import GSMRCNN
             model = GSMRCNN(config)
+        if cast_params:
+            variables = {**variables, "params": cast_params_for_inference(variables["params"], config.compute_dtype)}
         if target_background not in ("mean", "zero"):
             raise ValueError(f"target_background must be 'mean' or 'zero', got {target_background!r}")
         self.config, self.model = config, model

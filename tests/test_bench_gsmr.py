@@ -3,7 +3,6 @@ of convolutions and dots from HLO (hand-computed), the lever names of profiles, 
 comparisons and table of a result, the parameters cast once for inference."""
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from eval import bench_gsmr, bench_report, profile_summary
@@ -109,20 +108,6 @@ def test_comparisons_and_table_of_a_result():
     text = bench_report.format_table(result)
     assert "paper:all" in text and "450.0" in text and "30/23%" in text
     assert "not run: 60 s left" in text and "skipped quick:all" in text and "8.20" in text
-
-
-def test_inference_params_cast_what_the_layers_cast_and_keep_the_rest():
-    from jaxtog.models.gsmr import init_variables, tiny_config
-    shapes = jax.eval_shape(lambda k: init_variables(tiny_config(dtype="bfloat16"), k), jax.random.key(0))
-    params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes["params"])
-    cast = bench_gsmr.inference_params(params, jnp.bfloat16)
-    flat = {"/".join(getattr(k, "key", str(k)) for k in path): a.dtype
-            for path, a in jax.tree_util.tree_flatten_with_path(cast)[0]}
-    assert flat["backbone/conv1/kernel"] == jnp.bfloat16
-    assert flat["fpn/output2/kernel"] == jnp.bfloat16 and flat["fpn/output2/bias"] == jnp.bfloat16
-    assert flat["box_head/fc1/kernel"] == jnp.bfloat16
-    assert flat["backbone/bn1/gn/scale"] == np.float32 and flat["mask_head/norm1/bias"] == np.float32
-    assert flat["box_head/cls/kernel"] == np.float32 and flat["grasp_head/grasp/bias"] == np.float32
 
 
 def test_budget_skips_what_would_not_finish():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxtog.models.gsmr import GSMRCNN, GSMRConfig
-from jaxtog.predict import (GSMRPredictor, boxes_to_input, grasps_to_input, letterbox, map_detections,
+from jaxtog.predict import (GSMRPredictor, cast_params_for_inference, boxes_to_input, grasps_to_input, letterbox, map_detections,
                             paste_mask_probs, paste_masks, prepare_target, restore_variables,
                             unpack_masks)
 
@@ -231,3 +231,39 @@ def test_restore_variables_from_train_loop_checkpoint(tmp_path):
     assert pred.step == 7 and pred.config.image_size == (64, 96) and pred.config.max_detections == 4
     out = pred.predict(np.zeros((64, 96, 3), np.uint8), np.zeros((32, 32, 3), np.uint8))
     assert out["scores"][0] == pytest.approx(0.9 + 0.25)                # the restored bias
+
+
+def test_cast_params_casts_what_the_layers_cast_and_keep_the_rest():
+    from jaxtog.models.gsmr import init_variables, tiny_config
+    shapes = jax.eval_shape(lambda k: init_variables(tiny_config(dtype="bfloat16"), k), jax.random.key(0))
+    params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes["params"])
+    cast = cast_params_for_inference(params, jnp.bfloat16)
+    flat = {"/".join(getattr(k, "key", str(k)) for k in path): a.dtype
+            for path, a in jax.tree_util.tree_flatten_with_path(cast)[0]}
+    assert flat["backbone/conv1/kernel"] == jnp.bfloat16
+    assert flat["fpn/output2/kernel"] == jnp.bfloat16 and flat["fpn/output2/bias"] == jnp.bfloat16
+    assert flat["box_head/fc1/kernel"] == jnp.bfloat16
+    assert flat["backbone/bn1/gn/scale"] == np.float32 and flat["mask_head/norm1/bias"] == np.float32
+    assert flat["box_head/cls/kernel"] == np.float32 and flat["grasp_head/grasp/bias"] == np.float32
+
+
+def test_predictor_casting_bf16_weights_once_agrees_to_bf16_rounding():
+    """``cast_params=True`` casts conv/dense weights once; detections agree with those of
+    the float32 masters to bf16 rounding (not bitwise: XLA may keep excess precision for
+    weights cast inside the jit), the same instances in the same order."""
+    cfg = TINY.replace(dtype="bfloat16")
+    variables = random_variables(cfg, seed=1)
+    cast, masters = GSMRPredictor(cfg, variables, cast_params=True), GSMRPredictor(cfg, variables)
+    assert cast.variables["params"]["backbone"]["conv1"]["kernel"].dtype == jnp.bfloat16
+    assert masters.variables["params"]["backbone"]["conv1"]["kernel"].dtype == jnp.float32
+    rng = np.random.default_rng(4)
+    scene = rng.integers(0, 256, (64, 96, 3), dtype=np.uint8)
+    target = rng.integers(0, 256, (30, 24, 3), dtype=np.uint8)
+    a, b = cast.predict(scene, target), masters.predict(scene, target)
+    n = int(b["num_valid"])
+    assert n > 0 and int(a["num_valid"]) == n
+    np.testing.assert_allclose(a["boxes"][:n], b["boxes"][:n], rtol=0.02, atol=0.5)
+    np.testing.assert_allclose(a["scores"][:n], b["scores"][:n], atol=0.02)
+    # the random-weight grasp head's outputs reach hundreds of pixels and amplify rounding
+    np.testing.assert_allclose(a["grasps"][:n, :4], b["grasps"][:n, :4], rtol=0.05, atol=3.0)
+    assert (a["masks"][:n] == b["masks"][:n]).mean() > 0.97
