@@ -542,7 +542,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             result["components"] = bench_components.run(batch_size=args.batch_size, iters=args.component_iters,
                                                          deadline=budget.deadline)
             continue
-        run = runs.setdefault(cfg, ConfigRun(cfg, base_configs[cfg], args.batch_size))
+        if cfg not in runs:
+            try:
+                runs[cfg] = ConfigRun(cfg, base_configs[cfg], args.batch_size)
+            except ConfigError as e:    # a batch the devices cannot split: one line, exit 2
+                return report_user_error(e)
+        run = runs[cfg]
         need = PRIOR_S.get(cfg, 60.0) if run.last_cost_s is None else run.last_cost_s
         msg = budget.skip(need, f"{cfg}:{var}")
         if msg:
