@@ -13,10 +13,20 @@ import numpy as np
 from jaxtog.data.io import DatasetError, read_json
 
 
+EARLY_STEPS = 5       # steps of the loss-trace equality check (see add_comparisons)
+
+
 def add_comparisons(result: dict[str, Any]) -> None:
     """Per config: each variant's ratio to its ``base`` (else the first variant) in
-    images/s, and the largest relative difference of their loss traces; each variant's
-    ratio to every torchvision setting."""
+    images/s, and the largest relative difference of their loss traces over the first
+    :data:`EARLY_STEPS` steps and over all of them; each variant's ratio to every
+    torchvision setting.
+
+    Both traces start from the same state and batch, but a two-stage detector is chaotic
+    when it overfits one batch: float rounding that differs between two equal functions
+    flips a proposal or a sampled RoI, and the traces drift apart after ~6 steps (tiny
+    config on a CPU: equal to 1e-3 for 6 steps, 0.5 apart by step 21). The early figure
+    is the equality check; the full one shows the drift."""
     runs = [r for r in result.get("variants", []) if "images_per_s" in r]
     torch_ips = {s: t["images_per_s"] for s, t in result.get("torchvision", {}).items() if "images_per_s" in t}
     for r in runs:
@@ -25,7 +35,9 @@ def add_comparisons(result: dict[str, Any]) -> None:
         r["vs_base"] = r["images_per_s"] / base["images_per_s"]
         n = min(len(r["loss_trace"]), len(base["loss_trace"]))
         a, b = np.asarray(r["loss_trace"][:n]), np.asarray(base["loss_trace"][:n])
-        r["loss_max_rel_diff_vs_base"] = float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-6))) if n else None
+        rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-6)
+        r["loss_max_rel_diff_vs_base"] = float(rel[:EARLY_STEPS].max()) if n else None
+        r["loss_max_rel_diff_vs_base_all_steps"] = float(rel.max()) if n else None
         r["vs_torchvision"] = {s: r["images_per_s"] / v for s, v in torch_ips.items()}
         c = result.get("ceilings", {})
         if c and r.get("flops_per_image"):
@@ -73,7 +85,7 @@ def format_table(result: dict[str, Any]) -> str:
                  f"(datasheet {_f(c.get('datasheet_gb_s'), '{:.0f}')})")
     L.append(f"{'training':<22s}{'img/s':>8s} {'synced step ms med [p10-p90]':>29s} {'GFLOP/im':>9s} "
              f"{'%peak m/ds':>11s} {'init s':>7s} {'compile s':>10s} {'1st step s':>10s} {'loss@end':>9s} "
-             f"{'dloss':>7s} {'x base':>7s}")
+             f"{'dloss@5':>7s} {'x base':>7s}")
     for s, t in result.get("torchvision", {}).items():
         name = f"torchvision {s}"
         if "images_per_s" not in t:

@@ -92,8 +92,8 @@ def test_comparisons_and_table_of_a_result():
               "torchvision": {"eager": {"images_per_s": 25.0, "step": {"median_ms": 1280, "p10_ms": 1270, "p90_ms": 1300},
                                         "warmup_s": [9.0], "loss": 2.2},
                               "compile": {"setting": "compile", "skipped": "not run: 60 s left"}},
-              "variants": [_run("base", 300.0, [4.0, 3.5, 3.0], init_s=31.0),
-                           _run("all", 450.0, [4.0, 3.5, 3.03]),
+              "variants": [_run("base", 300.0, [4.0, 3.5, 3.0, 2.9, 2.8, 2.0, 1.0], init_s=31.0),
+                           _run("all", 450.0, [4.0, 3.5, 3.03, 2.9, 2.8, 1.5, 1.5]),
                            {"config": "quick", "variant": "all", "skipped": "skipped quick:all: needs ~120 s, 40 s left"}],
               "detect_b1": [{"config": "paper", "variant": "base", "params": "float32", "compile_s": 20.0,
                              "latency": {"median_ms": 8.2, "p10_ms": 8.1, "p90_ms": 8.4}}],
@@ -101,7 +101,8 @@ def test_comparisons_and_table_of_a_result():
     bench_report.add_comparisons(result)
     base, fast = result["variants"][:2]
     assert base["vs_base"] == 1.0 and fast["vs_base"] == pytest.approx(1.5)
-    assert fast["loss_max_rel_diff_vs_base"] == pytest.approx(0.01)
+    assert fast["loss_max_rel_diff_vs_base"] == pytest.approx(0.01)            # first 5 steps
+    assert fast["loss_max_rel_diff_vs_base_all_steps"] == pytest.approx(0.5)   # the drift after
     assert fast["vs_torchvision"] == {"eager": pytest.approx(18.0)}
     assert fast["tflops_per_s"] == pytest.approx(225.0)          # 5e11 x 450 / 1e12
     assert fast["fraction_of_measured_peak"] == pytest.approx(0.3)
