@@ -16,6 +16,9 @@
 #       simulated Table III (its grasps executed in MJX), and the real-object composite AP
 #       when /tmp/UMD_i exists (eval/gpu/composite.sh).
 # RECIPE is sgd or adamw. Evaluation JSONs and logs go to $OUT (or ./gpu_out).
+# A CPU dry run of the whole flow (checks this script, not a result):
+#   RECIPE_CONFIG=tiny SEL_SCENES=4 TEST_SCENES=4 TRIALS=8 bash eval/gpu/gsmr_recipe.sh ab 4 8 8
+#   RECIPE_CONFIG=tiny TRIALS=8 bash eval/gpu/gsmr_recipe.sh continue adamw 60 8
 set -uo pipefail
 MODE=${1:-ab}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -25,6 +28,7 @@ quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl"; }
 t0=$(date +%s)
 stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
 TRAIN=/tmp/recipe_train; SEL=/tmp/recipe_sel; TEST=/tmp/recipe_test
+CONFIG=${RECIPE_CONFIG:-quick}; TRIALS=${TRIALS:-400}
 
 recipe_args() {   # the two recipes compared; everything else is the `quick` config
   case $1 in
@@ -41,8 +45,8 @@ evaluate() {   # WORKDIR DATA NAME: Tables I/II at the protocol threshold (0.9) 
 if [ "$MODE" = ab ]; then
   AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-5500}
   python -m sim.make_dataset --out $TRAIN --scenes "$SCENES" --seed 0 --workers 16 --no-progress 2>&1 | quiet | tail -1
-  python -m sim.make_dataset --out $SEL --scenes 100 --seed 2 --workers 16 --no-progress 2>&1 | quiet | tail -1
-  python -m sim.make_dataset --out $TEST --scenes 200 --seed 1 --workers 16 --no-progress 2>&1 | quiet | tail -1
+  python -m sim.make_dataset --out $SEL --scenes "${SEL_SCENES:-100}" --seed 2 --workers 16 --no-progress 2>&1 | quiet | tail -1
+  python -m sim.make_dataset --out $TEST --scenes "${TEST_SCENES:-200}" --seed 1 --workers 16 --no-progress 2>&1 | quiet | tail -1
   for D in $SEL $TEST; do   # every image of the separate-seed sets is evaluated
     cat $D/data_split/training_0.txt $D/data_split/validation_0.txt > $D/data_split/all_0.txt
   done
@@ -51,7 +55,7 @@ if [ "$MODE" = ab ]; then
   DECAY=$(python -c "print(0.8 * $TOTAL / $AB)")
   for R in sgd adamw; do
     WD=/tmp/runs/recipe_$R
-    python -m train.gsmr --config quick --split image --data $TRAIN --workdir $WD --steps "$AB" \
+    python -m train.gsmr --config "$CONFIG" --split image --data $TRAIN --workdir $WD --steps "$AB" \
         $(recipe_args $R) --set optim.decay_at=$DECAY --set train.max_train_seconds=400 --no-progress \
         2>&1 | quiet | tail -3
     python - "$WD" <<'EOF'
@@ -70,15 +74,16 @@ EOF
 else
   R=${2:?recipe}; MAXS=${3:-300}; TOTAL=${4:-5500}
   WD=/tmp/runs/recipe_$R
-  python -m train.gsmr --config quick --split image --data $TRAIN --workdir $WD --steps "$TOTAL" \
+  python -m train.gsmr --config "$CONFIG" --split image --data $TRAIN --workdir $WD --steps "$TOTAL" \
       $(recipe_args $R) --set train.max_train_seconds="$MAXS" --no-progress 2>&1 | quiet | tail -4
   cp $WD/metrics.jsonl "$OUT/metrics_$R.jsonl"
   stamp trained
   evaluate $WD $TEST "test_${R}"
   stamp evaluated
-  python -m eval.sim_trials --grasps gsmr --workdir $WD --data $TEST --trials 400 --score-threshold 0.5 \
+  python -m eval.sim_trials --grasps gsmr --workdir $WD --data $TEST --split all --trials "$TRIALS" --score-threshold 0.5 \
       --cpu-procs 16 --cross-check 100 --out "$OUT/table3" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -30
   stamp "table III"
   # real-object composites (carry .data/umd_i.tgz and unpack it to /tmp first; see eval/gpu/composite.sh)
-  [ -d /tmp/UMD_i ] && bash eval/gpu/composite.sh $WD /tmp/UMD_i 200 0 2>&1 | tail -40 && stamp composites
+  if [ -d /tmp/UMD_i ]; then bash eval/gpu/composite.sh $WD /tmp/UMD_i 200 0 2>&1 | tail -40; stamp composites
+  else echo "no /tmp/UMD_i: composite AP not run"; fi
 fi
