@@ -14,6 +14,10 @@
 # (image, object, task) presentations for Table VI. SEG_THRESHOLD: the segment confidence cut
 # (default 0.5 for these briefly trained models; the library default is OS-TOG's 0.9).
 # PRESET: AffCorrs preset of eval.umd_i (default synthetic_tuned). JSONs and logs -> $OUT.
+# MATCHER_CONFIG (default resnet50): the config of a matcher trained here. A CPU dry run
+# after `bash eval/gpu/ostog_models.sh 8 40 tiny 6 4` (checks the flow, not a result):
+#   DATA=/tmp/ostog_syn8 SEG_WD=/tmp/runs/ostog_segmenter_tiny GRASP_WD=/tmp/runs/ostog_grasp_detector_tiny \
+#   MATCHER_WD=/tmp/runs/ostog_matcher_tiny MATCHER_CONFIG=tiny bash eval/gpu/ostog_tables.sh 2 4 0.0 30
 set -uo pipefail
 IMAGES=${1:-60}; PRES=${2:-400}; SEG=${3:-0.5}; MSEC=${4:-90}; PRESET=${5:-synthetic_tuned}
 DATA=${DATA:-/tmp/ostog_syn1000}
@@ -42,7 +46,7 @@ for pair in "segmenter:$SEG_WD" "grasp_detector:$GRASP_WD"; do
   fi
 done
 if [ ! -f "$MATCHER_WD/config.json" ]; then
-  python -m train.matcher --config resnet50 --data "$DATA" --umd none --workdir "$MATCHER_WD" \
+  python -m train.matcher --config "${MATCHER_CONFIG:-resnet50}" --data "$DATA" --umd none --workdir "$MATCHER_WD" \
       --set train.max_train_seconds=$MSEC --no-progress 2>&1 | quiet | tail -12
   stamp "matcher trained here (${MSEC} s)"
 fi
