@@ -183,33 +183,41 @@ def summarise(rows: list[dict], scores: dict) -> dict:
     n = len(rows)
     out = {"presentations": n, "detected": sum(r["detected"] for r in rows),
            "matched": sum(r["matched"] for r in rows)}
-    out["detection_rate"] = out["detected"] / n if n else float("nan")
-    out["matching_rate"] = out["matched"] / n if n else float("nan")
+    # None, not NaN, where nothing was counted: the JSON stays strict (io.read_json refuses NaN)
+    out["detection_rate"] = out["detected"] / n if n else None
+    out["matching_rate"] = out["matched"] / n if n else None
     for split, per in scores.items():
         affs = {a: {"iou": float(np.mean([s[0] for s in v])), "fw": float(np.mean([s[1] for s in v])),
                     "pairs": len(v)} for a, v in sorted(per.items())}
         out[split] = {"per_affordance": affs,
-                      "mean_iou": float(np.mean([v["iou"] for v in affs.values()])) if affs else float("nan"),
-                      "mean_fw": float(np.mean([v["fw"] for v in affs.values()])) if affs else float("nan"),
+                      "mean_iou": float(np.mean([v["iou"] for v in affs.values()])) if affs else None,
+                      "mean_fw": float(np.mean([v["fw"] for v in affs.values()])) if affs else None,
                       "pairs": sum(v["pairs"] for v in affs.values())}
     return out
 
 
+def _num(x: float | None, width: int, fmt: str = ".3f") -> str:
+    """``x`` formatted to ``width``, or ``-`` where there is no value (nothing scored)."""
+    return f"{'-':>{width}s}" if x is None else f"{x:{width}{fmt}}"
+
+
 def format_table_v(s: dict) -> str:
+    pct = lambda r: "-" if r is None else f"{100 * r:.1f} %"
     lines = [f"Table V (synthetic test scenes): {s['presentations']} presentations; object detected "
-             f"{s['detected']} ({100 * s['detection_rate']:.1f} %), matched {s['matched']} "
-             f"({100 * s['matching_rate']:.1f} %); IoU / F^w where matched",
+             f"{s['detected']} ({pct(s['detection_rate'])}), matched {s['matched']} "
+             f"({pct(s['matching_rate'])}); IoU / F^w where matched",
              f"  {'affordance':12s} {'intra IoU':>9s} {'F^w':>6s} {'n':>5s}   {'inter IoU':>9s} {'F^w':>6s} {'n':>5s}"
              f"   {'floor IoU':>9s} {'F^w':>6s}"]
     affs = sorted(set(s["intra"]["per_affordance"]) | set(s["inter"]["per_affordance"]))
-    nan = {"iou": float("nan"), "fw": float("nan"), "pairs": 0}
+    none = {"iou": None, "fw": None, "pairs": 0}
     for a in affs:
-        i, e, f = (s[k]["per_affordance"].get(a, nan) for k in ("intra", "inter", "floor"))
-        lines.append(f"  {a:12s} {i['iou']:9.3f} {i['fw']:6.3f} {i['pairs']:5d}   {e['iou']:9.3f} {e['fw']:6.3f} "
-                     f"{e['pairs']:5d}   {f['iou']:9.3f} {f['fw']:6.3f}")
-    lines.append(f"  {'mean':12s} {s['intra']['mean_iou']:9.3f} {s['intra']['mean_fw']:6.3f} {s['intra']['pairs']:5d}"
-                 f"   {s['inter']['mean_iou']:9.3f} {s['inter']['mean_fw']:6.3f} {s['inter']['pairs']:5d}"
-                 f"   {s['floor']['mean_iou']:9.3f} {s['floor']['mean_fw']:6.3f}   goal: mean IoU >= 0.80 (both)")
+        i, e, f = (s[k]["per_affordance"].get(a, none) for k in ("intra", "inter", "floor"))
+        lines.append(f"  {a:12s} {_num(i['iou'], 9)} {_num(i['fw'], 6)} {i['pairs']:5d}   {_num(e['iou'], 9)} "
+                     f"{_num(e['fw'], 6)} {e['pairs']:5d}   {_num(f['iou'], 9)} {_num(f['fw'], 6)}")
+    lines.append(f"  {'mean':12s} {_num(s['intra']['mean_iou'], 9)} {_num(s['intra']['mean_fw'], 6)} "
+                 f"{s['intra']['pairs']:5d}   {_num(s['inter']['mean_iou'], 9)} {_num(s['inter']['mean_fw'], 6)} "
+                 f"{s['inter']['pairs']:5d}   {_num(s['floor']['mean_iou'], 9)} {_num(s['floor']['mean_fw'], 6)}"
+                 "   goal: mean IoU >= 0.80 (both)")
     return "\n".join(lines)
 
 

@@ -7,6 +7,7 @@ instance on its grasp part (else its centre). So the expected counts are known: 
 presentations, 2 matched; intra-class scores equal the floor's; Table VI's in-region
 verdicts follow the ground-truth part masks.
 """
+import json
 import argparse
 
 import numpy as np
@@ -188,3 +189,15 @@ def test_sim_trials_runs_the_ostog_source_in_cpu_mujoco(data, tmp_path, monkeypa
     assert tot["success"] == sum(r["success"] and not r["unstable"] for r in ran)
     assert all("parts_grasp" in r for r in ran)
     assert [p["success"] for p in pres if p["trial"]] == [r["success"] and not r["unstable"] for r in ran]
+
+
+def test_table_v_with_nothing_scored_prints_dashes_and_writes_strict_json(tmp_path):
+    from eval.ostog_tables import format_table_v, summarise
+    from jaxtog.data.io import read_json
+    s = summarise([], {"intra": {}, "inter": {}, "floor": {}})
+    assert s["detection_rate"] is None and s["intra"]["mean_iou"] is None
+    text = format_table_v(s)
+    assert "nan" not in text and "object detected 0 (-)" in text
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps(s))
+    assert read_json(path)["inter"]["mean_fw"] is None
