@@ -7,8 +7,8 @@ instance on its grasp part (else its centre). So the expected counts are known: 
 presentations, 2 matched; intra-class scores equal the floor's; Table VI's in-region
 verdicts follow the ground-truth part masks.
 """
-import json
 import argparse
+import json
 
 import numpy as np
 import pytest
