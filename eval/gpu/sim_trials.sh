@@ -15,6 +15,7 @@
 #       (--baseline-set: the 0.2 s hold) and the pair culls (--compare, batch 8192) side by
 #       side on the same trials, and a one-step profile
 #       (logs also in $OUT: sim_bench.log, trial_benchmark.log, speed/sim_benchmark.json)
+#       CPU dry run of the flow (not a result): COMPARE_BATCH=32 bash eval/gpu/sim_trials.sh speed 20 32 2
 # Writes JSONs, pictures and logs to $OUT (or ./gpu_out).
 set -uo pipefail
 MODE=${1:-gt}; SCENES=${2:-2000}
@@ -44,7 +45,7 @@ elif [ "$MODE" = speed ]; then
   echo "[sim.bench done at $(( $(date +%s) - t0 )) s]"
   # baseline = the trial settings of the H100 run of 2026-12-13 (4,533 trials/s at 8192: a 0.2 s
   # hold); compare1/2 = MJX's pair cull to the 12 / 8 nearest pairs per collision function
-  python -m eval.sim_trials --benchmark --data "$DATA" --batch 8192 --batch-sweep "$BATCHES" --layout-groups 1 \
+  python -m eval.sim_trials --benchmark --data "$DATA" --batch "${COMPARE_BATCH:-8192}" --batch-sweep "$BATCHES" --layout-groups 1 \
       --baseline-set hold_s=0.2 --compare physics.max_geom_pairs=12 --compare physics.max_geom_pairs=8 \
       --profile-step \
       --cpu-procs 16 --out "$OUT/speed" --compile-cache /tmp/jax_cache 2>&1 | quiet \
