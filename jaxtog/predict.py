@@ -220,7 +220,8 @@ def cast_params_for_inference(params: Any, dtype: Any) -> Any:
 
     Not bit-identical: with float32 masters XLA may keep the cast-inside-jit weights at
     float32 precision (``xla_allow_excess_precision``), so ``detect`` moves by bf16
-    rounding (boxes within 0.31 px, scores within 1.3e-5, the same masks on the random-weight tiny model of tests/test_predict.py on a CPU)."""
+    rounding (boxes within 0.31 px, scores within 1.3e-5, the same masks, on the
+    random-weight tiny model of tests/test_predict.py on a CPU)."""
     def cast(path, a):
         names = [getattr(k, "key", str(k)) for k in path]
         keep = (names[-1] not in ("kernel", "bias") or any(n in F32_LAYERS for n in names[-2:-1])
