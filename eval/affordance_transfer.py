@@ -115,7 +115,8 @@ def subsample(pairs: dict, max_pairs: int | None, seed: int) -> dict:
 
 def summarise(scores: dict, pairs: dict) -> dict:
     """Per-pair ``scores[(i, j, aff)] = (iou, fw)`` -> per-affordance and mean IoU/F^w
-    (an affordance with no pairs left is not in the mean)."""
+    (an affordance with no pairs left is not in the mean; with none left at all the means
+    are None, never NaN, so a JSON reader and a table both see "no score")."""
     out = {}
     for proto, per_aff in pairs.items():
         rows = {}
@@ -125,8 +126,8 @@ def summarise(scores: dict, pairs: dict) -> dict:
             v = np.array([scores[(i, j, aff)] for i, j in lst])
             rows[aff] = {"iou": float(v[:, 0].mean()), "fw": float(v[:, 1].mean()), "pairs": len(lst)}
         out[proto] = {"per_affordance": rows,
-                      "mean_iou": float(np.mean([r["iou"] for r in rows.values()])) if rows else float("nan"),
-                      "mean_fw": float(np.mean([r["fw"] for r in rows.values()])) if rows else float("nan")}
+                      "mean_iou": float(np.mean([r["iou"] for r in rows.values()])) if rows else None,
+                      "mean_fw": float(np.mean([r["fw"] for r in rows.values()])) if rows else None}
     return out
 
 
@@ -141,8 +142,13 @@ def over_seeds(per_seed: list[dict]) -> dict:
             rows[aff] = {m: float(np.mean([x[m] for x in rs])) for m in ("iou", "fw")} | {"pairs": r["pairs"]}
         mi = [s[proto]["mean_iou"] for s in per_seed]
         mf = [s[proto]["mean_fw"] for s in per_seed]
-        out[proto] = {"per_affordance": rows, "mean_iou": float(np.mean(mi)), "mean_fw": float(np.mean(mf)),
-                      "mean_iou_std": float(np.std(mi)), "mean_fw_std": float(np.std(mf)),
+        # the pair set is the same for every seed, so a None mean is None in all of them
+        scored = None not in mi and None not in mf
+        out[proto] = {"per_affordance": rows,
+                      "mean_iou": float(np.mean(mi)) if scored else None,
+                      "mean_fw": float(np.mean(mf)) if scored else None,
+                      "mean_iou_std": float(np.std(mi)) if scored else None,
+                      "mean_fw_std": float(np.std(mf)) if scored else None,
                       "seeds": {"mean_iou": mi, "mean_fw": mf}}
     return out
 

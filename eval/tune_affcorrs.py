@@ -182,6 +182,10 @@ def evaluate(crops, pairs, setting: dict, protocol: str, extractor_name: str = "
     res = run_rows(crops, pairs, extractor, config, [protocol], [(False, False)], [0], progress=False)
     row = next(iter(res["rows"].values()))
     floor = res["floors"][protocol]
+    unscored = [split for split in ("intra", "inter") if row[split]["mean_iou"] is None]
+    if unscored:   # an objective needs both splits; say so rather than tune on NaN
+        raise ValueError(f"the tuning pairs leave no scored pair in the {' and '.join(unscored)} split "
+                         "(every reference or target part is empty); use more scenes")
     return {"objective": 0.5 * (row["intra"]["mean_iou"] + row["inter"]["mean_iou"]),
             "intra_iou": row["intra"]["mean_iou"], "inter_iou": row["inter"]["mean_iou"],
             "intra_fw": row["intra"]["mean_fw"], "inter_fw": row["inter"]["mean_fw"],
@@ -252,13 +256,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(crops)} crops of {len({c.category_names[0] for c in crops})} categories (skipped {skipped}); "
           f"{n['intra']} intra / {n['inter']} inter pairs; same-instance pairs dropped: "
           f"{counts['same_instance_dropped']}", flush=True)
-    if args.evaluate_only:
-        best, history = {}, []
-        r = evaluate(crops, pairs, {}, args.target_mask)
-        print(json.dumps(r, indent=1))
-        history.append(r | {"setting": {}})
-    else:
-        best, history = coordinate_descent(crops, pairs, args.target_mask, min_gain=args.min_gain)
+    try:
+        if args.evaluate_only:
+            best, history = {}, []
+            r = evaluate(crops, pairs, {}, args.target_mask)
+            print(json.dumps(r, indent=1))
+            history.append(r | {"setting": {}})
+        else:
+            best, history = coordinate_descent(crops, pairs, args.target_mask, min_gain=args.min_gain)
+    except ValueError as e:   # e.g. no scored pair left in a split
+        print(f"eval.tune_affcorrs: {root}: {e}", file=sys.stderr)
+        return 2
     preset = preset_dict(best)
     print(f"chosen ({args.target_mask} protocol): {best or 'untuned'}")
     print(f"SYNTHETIC_TUNED = {preset!r}")

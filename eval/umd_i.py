@@ -172,8 +172,9 @@ def format_table(rows: dict[str, dict], affs: list[str]) -> str:
                 r = res[proto]
                 vals = "".join(f"{r['per_affordance'][a][mkey]:8.3f}" if a in r["per_affordance"] else f"{'-':>8}"
                                for a in affs)
-                std = r.get(f"mean_{mkey}_std")
-                lines.append(f"{name:<{width}}{vals}{r['mean_' + mkey]:8.3f}" + (f"{std:7.3f}" if std is not None else ""))
+                mean, std = r["mean_" + mkey], r.get(f"mean_{mkey}_std")
+                mean_s = f"{mean:8.3f}" if mean is not None else f"{'-':>8}"   # None: no pair scored
+                lines.append(f"{name:<{width}}{vals}{mean_s}" + (f"{std:7.3f}" if std is not None else ""))
             lines.append("")
     return "\n".join(lines)
 

@@ -289,3 +289,18 @@ def test_synthetic_crops_and_tuning_pairs(tmp_path):
     assert tune.main(["--data", str(tmp_path / "UMD_i")]) == 2                     # never a test set
     assert tune.setting_objects({"config.crf": 0.25, "extractor.coord_weight": 0.5, "config.k_target": 40}) == (
         ["crf.gauss_compat=10.0", "crf.bilateral_compat=6.25", "k_target=40"], {"coord_weight": 0.5})
+
+
+def test_a_protocol_with_no_scored_pair_is_none_not_nan():
+    """No pair left anywhere: the means are None (JSON null, '-' in the table), never NaN."""
+    import json
+    res = at.summarise({}, {"intra": {"grasp": []}, "inter": {}})
+    assert res["intra"]["mean_iou"] is None and res["inter"]["mean_fw"] is None
+    seeds = at.over_seeds([res, res])
+    assert seeds["intra"]["mean_iou"] is None and seeds["intra"]["mean_iou_std"] is None
+    assert "NaN" not in json.dumps(seeds)
+    table = umd_i.format_table({"affcorrs": seeds}, ["grasp"])
+    assert "nan" not in table.lower() and "affcorrs" in table
+    # one scored split, one empty: the scored mean stays a number
+    mixed = at.over_seeds([at.summarise({(0, 1, "grasp"): (0.5, 0.4)}, {"intra": {"grasp": [(0, 1)]}, "inter": {}})])
+    assert mixed["intra"]["mean_iou"] == 0.5 and mixed["inter"]["mean_iou"] is None
