@@ -1,6 +1,7 @@
 """Shared by the detector tests: a short training trace of any detector (GSMR-CNN, Mask
 R-CNN) with every loss term and aux scalar per step."""
 import jax
+import jax.numpy as jnp
 import optax
 
 from jaxtog.models.gsmr import compile_once
@@ -9,7 +10,9 @@ from jaxtog.models.gsmr import compile_once
 def train_trace(model, variables, batch, opt: optax.GradientTransformation, steps: int) -> list[dict]:
     """``steps`` optimiser steps of ``model``'s training loss on one fixed ``batch``; row i
     holds every loss term and aux scalar (floats) of step i, sampled with
-    ``fold_in(key(3), i)`` (deterministic: the recorded traces in test_detector_core)."""
+    ``fold_in(key(3), i)`` (deterministic: the recorded traces in test_detector_core), and
+    ``grad_norm/<module>``: the global norm of that step's gradient of each top-level
+    parameter module."""
     params = variables["params"]
     state = opt.init(params)
 
@@ -19,7 +22,9 @@ def train_trace(model, variables, batch, opt: optax.GradientTransformation, step
             return losses["total"], (losses, aux)
         (_, (losses, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
         updates, state = opt.update(grads, state, params)
-        return optax.apply_updates(params, updates), state, {**losses, **aux}
+        norms = {f"grad_norm/{name}": jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(g)))
+                 for name, g in grads.items()}
+        return optax.apply_updates(params, updates), state, {**losses, **aux, **norms}
 
     fn = compile_once(step, params, state, jax.random.key(0))
     rows = []

@@ -6,6 +6,14 @@ repository, float32 on the CPU): the parameter tree of each assembly and a fixed
 trace of every loss term over 5 SGD steps. The refactored assemblies reproduce them
 (bit for bit on the machine they were recorded on), so existing checkpoints load and
 GSMR-CNN learns what it learned before.
+
+Across CPUs the comparison cannot be bitwise: XLA's CPU code differs between CPUs, so
+the first forward pass moves by float rounding (~5e-7 relative, the AVX2 CPU of
+2026-12-23 against the CPU of the recording), and training on one batch amplifies it
+through the discrete choices (top-k proposals, sampled RoIs): 1.1 % apart by step 3 on the 2-core AVX2
+machine of 2026-12-23, where the original code (commit 0f31b2c, run beside this one) and
+the refactored code still agree bit for bit. So step 0 (the function and, for GSMR-CNN,
+its gradient per module) is held to rounding and the later steps to a few percent.
 """
 import hashlib
 
@@ -58,10 +66,21 @@ def tree_fingerprint(variables) -> dict:
             "sha256": hashlib.sha256("\n".join(rows).encode()).hexdigest()}
 
 
-def assert_trace(rows, names, expected):
+# Step-0 gradient norm of each module of the tiny GSMR-CNN (original code, commit 0f31b2c,
+# recorded 2026-12-23 on the AVX2 CPU; the refactored code gives the same bits there).
+GSMR_GRAD_NORMS = {"backbone": 0.7047827243804932, "box_head": 10.345104217529297, "fpn": 0.7770798802375793,
+                   "fusion": 0.676002562046051, "grasp_head": 1.3383015394210815,
+                   "mask_head": 1.6198559999465942, "rpn_head": 0.6890920400619507}
+
+
+def assert_trace(rows, names, expected, later_rtol: float = 5e-2):
+    """Step 0 to float rounding; steps 1.. within ``later_rtol`` (see the module docstring)."""
     got = np.asarray([[r[n] for n in names] for r in rows])
-    np.testing.assert_allclose(got, np.asarray(expected), rtol=1e-6, atol=1e-7,
-                               err_msg=f"loss trace changed; columns {names}")
+    expected = np.asarray(expected)
+    np.testing.assert_allclose(got[0], expected[0], rtol=1e-5, atol=1e-7,
+                               err_msg=f"first step's losses changed; columns {names}")
+    np.testing.assert_allclose(got[1:], expected[1:], rtol=later_rtol, atol=1e-3,
+                               err_msg=f"loss trace changed beyond rounding growth; columns {names}")
 
 
 # ------------------------------------------------------------------ refactor kept behaviour
@@ -73,7 +92,9 @@ def test_gsmr_tree_and_loss_trace_are_the_original_ones():
     assert fp["abs_sum"] == pytest.approx(GSMR_TREE["abs_sum"], rel=1e-9)          # same initial values
     assert sorted(variables["params"]) == ["backbone", "box_head", "fpn", "fusion", "grasp_head", "mask_head",
                                            "rpn_head"]
-    assert_trace(train_trace(GSMRCNN(cfg), variables, dummy_batch(cfg, 2, 0), optax.sgd(0.01), 5), GSMR_TERMS, GSMR_TRACE)
+    rows = train_trace(GSMRCNN(cfg), variables, dummy_batch(cfg, 2, 0), optax.sgd(0.01), 5)
+    assert_trace(rows, GSMR_TERMS, GSMR_TRACE)
+    assert {k: rows[0][f"grad_norm/{k}"] for k in GSMR_GRAD_NORMS} == pytest.approx(GSMR_GRAD_NORMS, rel=1e-4)
 
 
 @pytest.mark.slow

@@ -106,9 +106,11 @@ def drawn_scene() -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.slow
 def test_tiny_overfit_reaches_grasp_accuracy_one():
-    """100 Adam steps on the drawn scene; then every candidate above 0.5 is a correct
-    grasp (rotated IoU > 0.25 and < 30 deg against some ground truth), the top one
-    included (grasp accuracy 1.0), and every ground-truth grasp is found by one."""
+    """150 Adam steps on the drawn scene (100 found 6 of the 7 ground-truth grasps on the
+    AVX2 CPU of 2026-12-23 and 7 of 7 on the earlier sessions' CPU: XLA's float rounding
+    differs between CPUs); then every candidate above 0.5 is a correct grasp (rotated
+    IoU > 0.25 and < 30 deg against some ground truth), the top one included (grasp
+    accuracy 1.0), and every ground-truth grasp is found by one."""
     img, gt = drawn_scene()
     cfg = tiny_grasp_rcnn_config()
     model = GraspRCNN(cfg)
@@ -129,7 +131,7 @@ def test_tiny_overfit_reaches_grasp_accuracy_one():
 
     fn = compile_once(step, params, state, jax.random.key(0))
     history = []
-    for i in range(100):
+    for i in range(150):
         params, state, losses = fn(params, state, jax.random.fold_in(jax.random.key(1), i))
         history.append(float(losses["total"]))
     assert np.all(np.isfinite(history)) and history[-1] < 0.15 * history[0], history[::10]
