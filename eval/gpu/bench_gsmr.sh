@@ -12,6 +12,8 @@
 #   MODE paper (default): extras quick:all, quick:base, then single switches on paper.
 #   MODE quick: torchvision eager only, quick base / all / each single switch (cheaper compiles).
 #   MODE dry: the same flow on the tiny config at batch 2 (checks this script on a CPU).
+#   MODE short: for a call with < 5 min left: torchvision eager, ours paper all-on then
+#   base (each skipped if it would not fit), no profile, no warm-cache recompile.
 # Writes $OUT/bench.json (everything), log.txt, torch_compile.json, profiles.tgz.
 set -uo pipefail
 MODE=${1:-paper}; BUDGET=${2:-540}
@@ -31,16 +33,18 @@ nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm,power.limit,dri
   || echo "no nvidia-smi: not a GPU machine"
 quiet() { grep -vE "cuda_timer|Delay kernel|slow_operation_alarm|Constant folding an instruction|This isn't necessarily a bug|If you'd like to file a bug|^ *%|^$"; }
 CFG=paper; BS=32
+EXTRA="--warm-compile --profile /tmp/prof --profile-variants base,all,quick:base,quick:all --profile-steps 3"
+DETECT="--detect-variants base,all --detect-bf16"
 case $MODE in
+  short) VARIANTS=all,base; TORCH=eager; EXTRA=""; DETECT="--detect-variants all" ;;
   dry) VARIANTS=base,all,@components,roi_dense; TORCH=eager; CFG=tiny; BS=2 ;;
   paper) VARIANTS=base,all,@components,quick:all,quick:base,roi_f32,gn_fused,nms_packed,roi_dense; TORCH=eager,fast ;;
   quick) VARIANTS=quick:base,quick:all,@components,quick:roi_f32,quick:gn_fused,quick:nms_packed,quick:roi_dense
          TORCH=eager ;;
-  *) echo "MODE must be paper, quick or dry, got $MODE"; exit 2 ;;
+  *) echo "MODE must be paper, quick, short or dry, got $MODE"; exit 2 ;;
 esac
 python -m eval.bench_gsmr --config $CFG --batch-size $BS --steps 10 --torch $TORCH --torch-steps 10 \
-    --variants $VARIANTS --detect-variants base,all --detect-bf16 --warm-compile \
-    --profile /tmp/prof --profile-variants base,all,quick:base,quick:all --profile-steps 3 \
+    --variants $VARIANTS $DETECT $EXTRA \
     --deadline-at $((END - 25)) --json "$OUT/bench.json" 2>&1 | quiet | grep -v '^{' | tee "$OUT/log.txt" | tail -n 25
 echo "[bench done at $(( $(date +%s) - T0 )) s]"
 LEFT=$((END - $(date +%s)))
