@@ -11,7 +11,9 @@
 #       prediction; with AB_TEST=1 also on the test set (the headline is the recipe the
 #       selection set picks; the other's test figure is an ablation).
 #   bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
-#       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore), then
+#       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore; on a
+#       fresh machine it renders the training set (TRAIN_SCENES, default 3000, seed 0) and the
+#       test set first and trains from scratch), then
 #       Tables I/II on the TEST set at the protocol threshold (0.9) and at 0.05, and the
 #       simulated Table III (its grasps executed in MJX), and the real-object composite AP
 #       when /tmp/UMD_i exists (eval/gpu/composite.sh).
@@ -19,6 +21,8 @@
 # A CPU dry run of the whole flow (checks this script, not a result):
 #   RECIPE_CONFIG=tiny SEL_SCENES=4 TEST_SCENES=4 TRIALS=8 bash eval/gpu/gsmr_recipe.sh ab 4 8 8
 #   RECIPE_CONFIG=tiny TRIALS=8 bash eval/gpu/gsmr_recipe.sh continue adamw 60 8
+#   (and on a fresh machine, with no `ab` call before: add TRAIN_SCENES=8 TEST_SCENES=4; 139 s
+#   on the 2-core CPU, 2026-12-23)
 set -uo pipefail
 MODE=${1:-ab}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -42,14 +46,16 @@ evaluate() {   # WORKDIR DATA NAME: Tables I/II at the protocol threshold (0.9) 
       --out "$OUT/$3" --no-progress 2>&1 | quiet | grep -E "^(box|mask) |Table|queries|model:|threshold"
 }
 
+render() {   # DIR SCENES SEED, skipped when a complete copy is already there (a warm machine)
+  [ -f "$1/COMPLETE" ] || python -m sim.make_dataset --out "$1" --scenes "$2" --seed "$3" --workers 16 \
+      --no-progress 2>&1 | quiet | tail -1
+  # every image of the separate-seed sets is evaluated
+  [ "$3" = 0 ] || cat "$1/data_split/training_0.txt" "$1/data_split/validation_0.txt" > "$1/data_split/all_0.txt"
+}
+
 if [ "$MODE" = ab ]; then
   AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-5500}
-  python -m sim.make_dataset --out $TRAIN --scenes "$SCENES" --seed 0 --workers 16 --no-progress 2>&1 | quiet | tail -1
-  python -m sim.make_dataset --out $SEL --scenes "${SEL_SCENES:-100}" --seed 2 --workers 16 --no-progress 2>&1 | quiet | tail -1
-  python -m sim.make_dataset --out $TEST --scenes "${TEST_SCENES:-200}" --seed 1 --workers 16 --no-progress 2>&1 | quiet | tail -1
-  for D in $SEL $TEST; do   # every image of the separate-seed sets is evaluated
-    cat $D/data_split/training_0.txt $D/data_split/validation_0.txt > $D/data_split/all_0.txt
-  done
+  render $TRAIN "$SCENES" 0; render $SEL "${SEL_SCENES:-100}" 2; render $TEST "${TEST_SCENES:-200}" 1
   stamp data
   # decay_at scaled so the schedule is exactly that of a TOTAL-step run (no decay inside AB)
   DECAY=$(python -c "print(0.8 * $TOTAL / $AB)")
@@ -74,6 +80,9 @@ EOF
 else
   R=${2:?recipe}; MAXS=${3:-300}; TOTAL=${4:-5500}
   WD=/tmp/runs/recipe_$R
+  # A machine that went cold since the `ab` call has no data: render it again (same seeds,
+  # same files), so this mode alone is one whole run: render, train from scratch, evaluate.
+  render $TRAIN "${TRAIN_SCENES:-3000}" 0; render $TEST "${TEST_SCENES:-200}" 1; stamp data
   python -m train.gsmr --config "$CONFIG" --split image --data $TRAIN --workdir $WD --steps "$TOTAL" \
       $(recipe_args $R) --set train.max_train_seconds="$MAXS" --no-progress 2>&1 | quiet | tail -4
   cp $WD/metrics.jsonl "$OUT/metrics_$R.jsonl"
