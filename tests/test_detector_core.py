@@ -10,8 +10,8 @@ GSMR-CNN learns what it learned before.
 Across CPUs the comparison cannot be bitwise: XLA's CPU code differs between CPUs, so
 the first forward pass moves by float rounding (~5e-7 relative, the AVX2 CPU of
 2026-12-23 against the CPU of the recording), and training on one batch amplifies it
-through the discrete choices (top-k proposals, sampled RoIs): 1.1 % apart by step 3 on the 2-core AVX2
-machine of 2026-12-23, where the original code (commit 0f31b2c, run beside this one) and
+through the discrete choices (top-k proposals, sampled RoIs): up to 1.1 % apart within
+the 5 steps on the 2-core AVX2 machine of 2026-12-23, where the original code (commit 0f31b2c, run beside this one) and
 the refactored code still agree bit for bit. So step 0 (the function and, for GSMR-CNN,
 its gradient per module) is held to rounding and the later steps to a few percent.
 """
