@@ -1,10 +1,10 @@
 """Shared by the detector tests: a short training trace of any detector (GSMR-CNN, Mask
 R-CNN) with every loss term and aux scalar per step."""
 import jax
-import jax.numpy as jnp
 import optax
 
 from jaxtog.models.gsmr import compile_once
+from train.loop import _global_norm        # the trainer's own gradient norm
 
 
 def train_trace(model, variables, batch, opt: optax.GradientTransformation, steps: int) -> list[dict]:
@@ -22,8 +22,7 @@ def train_trace(model, variables, batch, opt: optax.GradientTransformation, step
             return losses["total"], (losses, aux)
         (_, (losses, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
         updates, state = opt.update(grads, state, params)
-        norms = {f"grad_norm/{name}": jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(g)))
-                 for name, g in grads.items()}
+        norms = {f"grad_norm/{name}": _global_norm(g) for name, g in grads.items()}
         return optax.apply_updates(params, updates), state, {**losses, **aux, **norms}
 
     fn = compile_once(step, params, state, jax.random.key(0))
