@@ -190,28 +190,45 @@ def picture_strip(groups: Sequence[td.TrialGroup], cfg: tr.TrialConfig, rows, pa
     if not pick:
         return "no trials to draw"
     e = cfg.phase_ends
-    steps = sorted({0, int(e[0] / cfg.timestep) - 1, cfg.grasp_steps - 1, int(e[2] / cfg.timestep) - 1,
-                    int(e[3] / cfg.timestep) - 1, cfg.num_steps - 1})
-    names = ["start", "approached", "closed", "lifted", "shaken", "end"]
+    named = {0: "start", int(e[0] / cfg.timestep) - 1: "approached", cfg.grasp_steps - 1: "closed",
+             int(e[2] / cfg.timestep) - 1: "lifted", int(e[3] / cfg.timestep) - 1: "shaken",
+             cfg.num_steps - 1: "end"}          # two phases ending on one step: the later name
+    steps = sorted(named)
+    names = [named[s] for s in steps]
     strips = []
     try:
         for r in pick:
             k, g = r["trial"], groups[r["group"]]
             frames, out = ct.render_trial(g.variants[int(g.batch.variant[k])], g.batch, k, group_config(cfg, g),
                                           steps)
-            row = np.concatenate(frames, axis=1)[..., ::-1].copy()
+            row = strip_row(frames, names)
             label = f"{r['image']} obj{r['target']} {r['category']}: {'SUCCESS' if r['success'] else 'FAIL'}" \
-                    f" (run), CPU re-run {'success' if out['success'] else 'fail'}"
+                    f" (run), CPU re-run {'success' if out['success'] else 'fail'}" \
+                    f"{' (unstable)' if out['unstable'] else ''}"
             cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 2, cv2.LINE_AA)
             cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-            for j, nm in enumerate(names[:len(frames)]):
-                cv2.putText(row, nm, (j * frames[0].shape[1] + 6, frames[0].shape[0] - 8),
-                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
             strips.append(row)
     except Exception as e:  # noqa: BLE001 -- no GL on this machine: say so, keep the results
         return f"pictures skipped: rendering failed ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa"
     cv2.imwrite(str(path), np.concatenate(strips, axis=0))
     return f"picture strip: {path} ({len(pick)} trials x {len(steps)} frames)"
+
+
+def strip_row(frames: Sequence[np.ndarray], names: Sequence[str], size: tuple[int, int] = (240, 320)
+              ) -> np.ndarray:
+    """One picture-strip row ``[H, len(names) * W, 3]`` (BGR) from RGB ``frames`` ``[H, W, 3]``
+    (``size`` = (H, W)), each named below. A CPU re-run that went unstable stops early (it was
+    stable in the batched run): its missing frames are drawn grey and say so, so every row
+    has one frame per name and the rows stack."""
+    import cv2
+    (h, w), n = size, len(names)
+    cells = [np.asarray(f)[..., ::-1] for f in frames[:n]]
+    cells += [np.full((h, w, 3), 64, np.uint8) for _ in range(n - len(cells))]
+    row = np.concatenate(cells, axis=1).copy()
+    for j in range(n):
+        text = names[j] if j < len(frames) else "(unstable: stopped)"
+        cv2.putText(row, text, (j * w + 6, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return row
 
 
 def apply_overrides(cfg: tr.TrialConfig, items: Sequence[str]) -> tr.TrialConfig:

@@ -361,3 +361,20 @@ def test_a_wrong_label_is_skipped_and_counted_a_wrong_scene_names_file_and_field
     meta_path.write_text('{"grasps": ' + "[" * 50000 + "]" * 50000 + "}")
     with pytest.raises(DatasetError, match=re.escape(f"{meta_path}: grasp_meta file is nested too deeply")):
         td.read_labels(img)
+
+
+def test_picture_strip_rows_of_an_early_stopped_cpu_rerun_still_stack():
+    # Seen on an H200 (2026-12-23): a trial stable in MJX went unstable in its CPU re-run, so
+    # its row had 3 frames and the next 5; np.concatenate raised after Table III was printed
+    # and before its JSON was written.
+    from eval.sim_trials import strip_row
+    names = ["start", "closed", "lifted", "end"]
+    red = np.zeros((24, 32, 3), np.uint8)
+    red[..., 0] = 255                                       # RGB red
+    full = strip_row([red] * 4, names, size=(24, 32))
+    short = strip_row([red] * 2, names, size=(24, 32))
+    assert full.shape == short.shape == (24, 4 * 32, 3)
+    assert np.concatenate([full, short], axis=0).shape == (48, 128, 3)
+    assert short[2, 2].tolist() == [0, 0, 255]              # drawn frame, now BGR
+    assert short[2, 2 * 32 + 2].tolist() == [64, 64, 64]    # missing frame: grey
+    assert strip_row([], names, size=(24, 32)).shape == (24, 128, 3)
