@@ -1,8 +1,8 @@
 """Train GSMR-CNN.
 
-    python -m train.gsmr                     # GPU: the paper config on the synthetic default
+    python -m train.gsmr                     # GPU: the r18_adamw recipe on the synthetic default
                                              # CPU only: a short demonstration (tiny config)
-    python -m train.gsmr [--config paper|quick|tiny|FILE.py] [--workdir DIR] [--steps N]
+    python -m train.gsmr [--config r18_adamw|paper|quick|tiny|FILE.py] [--workdir DIR] [--steps N]
         [--split image|object] [--data DIR] [--init-from WORKDIR] [--batch-size B]
         [--set section.key=value ...]
 
@@ -46,7 +46,9 @@ from train import loop
 from jaxtog.cli import USER_ERRORS, report_user_error
 from train.detection import add_common_flags, apply_common_flags, model_fns, run_and_report
 
-CONFIG_NAMES = ("paper", "quick", "tiny")
+CONFIG_NAMES = ("r18_adamw", "paper", "quick", "tiny")
+# The no-flag GPU run: the recipe issue 15's A/B chose (train/configs/gsmr_r18_adamw.py).
+GPU_DEFAULT = "r18_adamw"
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 
@@ -170,7 +172,7 @@ def train(config: Mapping[str, Any], workdir: str | Path, init_from: str | Path 
 
 def parse_args(argv: Sequence[str] | None):
     ap = argparse.ArgumentParser(prog="python -m train.gsmr", description=__doc__.split("\n\n")[0])
-    add_common_flags(ap, f"one of {CONFIG_NAMES} or a config .py file (default: paper on a GPU, a tiny "
+    add_common_flags(ap, f"one of {CONFIG_NAMES} or a config .py file (default: r18_adamw on a GPU, a tiny "
                      "demonstration on a CPU)", "checkpoints + metrics (default runs/gsmr_<config>_<split>)",
                      "an OCID-grasp layout folder (default: the synthetic default)")
     ap.add_argument("--split", choices=("image", "object"))
@@ -180,7 +182,7 @@ def parse_args(argv: Sequence[str] | None):
 def build_config(args) -> tuple[dict[str, Any], str, bool]:
     """The run's config from the flags; returns ``(config, name, is_demo)``."""
     demo = args.config is None and jax.default_backend() == "cpu"
-    name = args.config or ("tiny" if demo else "paper")
+    name = args.config or ("tiny" if demo else GPU_DEFAULT)
     config = load_config(name)
     if demo:
         from train.configs.gsmr_tiny import DEMO
@@ -206,13 +208,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("No GPU found: running a short DEMONSTRATION (tiny model, 128x160, "
               f"{config['train']['steps']} steps; a few minutes on 2 cores). It shows the pipeline "
               "end to end; it is not the paper's configuration.\n"
-              "For the full configuration run on a GPU:  python -m train.gsmr --config paper")
+              f"For the full recipe run on a GPU:  python -m train.gsmr --config {GPU_DEFAULT}")
     evaluate = (f"python -m eval.gsmr --workdir {workdir} --split {split}"
                 + (f" --data {config['dataset']['root']}" if config['dataset'].get('root') else ""))
     rc = run_and_report(lambda: train(config, workdir, init_from=args.init_from, progress=not args.no_progress),
                         workdir, evaluate)
     if rc == 0 and demo:
-        print("(demonstration only; full configuration:  python -m train.gsmr --config paper)")
+        print(f"(demonstration only; full recipe:  python -m train.gsmr --config {GPU_DEFAULT})")
     return rc
 
 

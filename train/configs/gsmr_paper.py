@@ -6,7 +6,7 @@
     python -m train.gsmr --config paper --data /data/OCID_grasp --init-from runs/gsmr_paper \\
         --workdir runs/gsmr_ocid_ft                                              # fine-tune
 
-(``python -m train.gsmr`` with no flags on a GPU is the first line.)
+(``python -m train.gsmr`` with no flags on a GPU runs ``r18_adamw``, the recipe the A/B chose.)
 
 From the paper / public code (valerija-h/grasping_siamese_mask_rcnn): SGD momentum 0.9, weight
 decay 1e-4, lr 0.02 then 0.002 for the last fifth, gradient clip 5, 25 epochs x 150

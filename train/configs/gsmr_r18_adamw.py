@@ -1,0 +1,21 @@
+"""GSMR-CNN r18_adamw: the recipe issue 15's A/B chose, and ``python -m train.gsmr``'s GPU default.
+
+    python -m train.gsmr                                   # on a GPU: this config, image-wise
+    python -m train.gsmr --config r18_adamw --split object --workdir runs/gsmr_r18_adamw_obj
+
+``quick`` (ResNet-18, fc 512, 480 x 640, batch 32, warm-up 200) with AdamW (lr 2e-4, weight
+decay 0.05) in place of the paper's SGD, on a 5,500-step schedule (lr x 0.1 at 4,400).
+From random weights, AdamW beat SGD at equal steps on the selection set (seed 2, never the
+test set): box AP 7.8 vs 3.7 at score 0.9, 17.5 vs 11.7 at 0.05, after 1,000 steps each
+(H200, 2026-12-23, ``AB_TEST=1 bash eval/gpu/gsmr_recipe.sh ab 1000 3000 5500``). The
+README's measured figures are of this schedule stopped by time at step 3,733 (before the
+decay); the full 5,500 steps (about 8 minutes at ~370 images/s) were not yet measured.
+"""
+from train.configs import gsmr_quick
+
+
+def get_config() -> dict:
+    c = gsmr_quick.get_config()
+    c["train"].update(steps=5500, checkpoint_every=500)
+    c["optim"].update(name="adamw", lr=2e-4, weight_decay=0.05)
+    return c
