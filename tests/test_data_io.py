@@ -5,11 +5,13 @@ import json
 import math
 import re
 
+import numpy as np
 import pytest
 
 from jaxtog import splits
 from jaxtog import workdir as workdirs
 from jaxtog.data import io
+from jaxtog.data.schema import SkipCounter
 
 DEEP = "[" * 50_000 + "]" * 50_000
 
@@ -131,3 +133,69 @@ def test_number_lines_rejects_non_ascii_digits(tmp_path):
         path.write_text(f"1 2\n{line}\n", encoding="utf-8")
         with pytest.raises(io.DatasetError, match=re.escape(f"{path}:2: non-numeric field in {line!r}")):
             list(io.number_lines(path, columns=2))
+
+
+def _rectangles_line_by_line(path, skips):
+    """The reader before its one-pass parse (2026-12-23): the oracle for read_rectangles."""
+    rows = list(io.number_lines(path, columns=2))
+    if len(rows) % 4:
+        raise io.DatasetError(f"{path}:{rows[len(rows) - len(rows) % 4][0]}: truncated rectangle")
+    corners, starts = [], []
+    for i in range(0, len(rows), 4):
+        pts = [v for _, v in rows[i:i + 4]]
+        if any(math.isnan(x) or math.isinf(x) for p in pts for x in p):
+            skips.skip("rectangle with NaN/inf", f"{path}:{rows[i][0]}")
+            continue
+        corners.append(pts)
+        starts.append(rows[i][0])
+    return np.asarray(corners, np.float64).reshape(-1, 4, 2), starts
+
+
+RECT = "10 20\n30 20\n30 40\n10 40\n"
+
+
+@pytest.mark.parametrize("text", [
+    RECT * 3,                                              # the usual file
+    RECT + "nan nan\n1 2\n3 4\n5 6\n" + RECT,              # a NaN rectangle between two (skipped, counted)
+    "\n  " + RECT.replace("\n", " \r\n") + "\n\n" + RECT,  # blank lines, CRLF, padding: line numbers kept
+    "1e1\t2.5E+0\n-.5 +3.\n7 inf\n0 0\n",                  # tabs, exponents, signs, inf
+    "",                                                    # no rectangles
+    RECT.replace("30 40", "٣0 40"),                        # an Arabic-Indic digit: line by line, error
+    RECT.replace("30 40", "30 40 50"),                     # three numbers: line by line, error
+    RECT + "1 2\n3 4\n",                                   # truncated: error naming the line
+    RECT.replace("30 20\n", "30\u300020\n"),               # an ideographic space (str.split splits it)
+])
+def test_read_rectangles_one_pass_equals_line_by_line(tmp_path, text):
+    path = tmp_path / "r.txt"
+    path.write_text(text, encoding="utf-8")
+    got_skips, ref_skips = SkipCounter(), SkipCounter()
+    try:
+        ref = _rectangles_line_by_line(path, ref_skips)
+    except io.DatasetError as e:
+        with pytest.raises(io.DatasetError, match=re.escape(str(e).split(":")[0] + ":" + str(e).split(":")[1])):
+            io.read_rectangles(path, got_skips)
+        return
+    corners, starts = io.read_rectangles(path, got_skips)
+    assert corners.dtype == ref[0].dtype and corners.shape == ref[0].shape and np.array_equal(corners, ref[0])
+    assert starts == ref[1] and all(type(s) is int for s in starts)
+    assert got_skips.counts == ref_skips.counts and got_skips.examples == ref_skips.examples
+
+
+@pytest.mark.parametrize("labels", [
+    np.array([[0, 3, 3], [7, 0, 1]], np.int32), np.array([[5, 5]], np.uint8),
+    np.array([[65535, 2]], np.uint16), np.array([[-1, 4, 4]], np.int16),
+    np.array([[70000, 1]], np.int32), np.zeros((0, 4), np.int32),
+])
+def test_label_ids_is_np_unique(labels):
+    got, ref = io.label_ids(labels), np.unique(labels)
+    assert got.dtype == ref.dtype and np.array_equal(got, ref)
+
+
+def test_read_rectangles_parses_the_usual_file_in_one_pass(tmp_path, monkeypatch):
+    path = tmp_path / "r.txt"
+    path.write_text(RECT * 2 + "nan 1\n2 3\n4 5\n6 7\n")
+    monkeypatch.setattr(io, "number_lines", lambda *a, **k: pytest.fail("parsed line by line"))
+    skips = SkipCounter()
+    corners, starts = io.read_rectangles(path, skips)
+    assert corners.shape == (2, 4, 2) and starts == [1, 5] and corners[1, 2].tolist() == [30.0, 40.0]
+    assert skips.counts == {"rectangle with NaN/inf": 1} and skips.examples["rectangle with NaN/inf"] == f"{path}:9"

@@ -43,6 +43,11 @@ _INT = re.compile(r"-?[0-9]{1,18}")
 # and skip them.
 _FLOAT = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|nan|inf|infinity)",
                     re.IGNORECASE)
+# A rectangle file as text_lines leaves it (stripped non-blank lines joined by newlines)
+# when every line is two ASCII numbers separated by spaces or tabs: read_rectangles parses
+# such a file in one pass and anything else line by line (which names the bad line).
+_NUM = _FLOAT.pattern
+_TWO_NUMBER_LINES = re.compile(rf"{_NUM}[ \t]+{_NUM}(?:\n{_NUM}[ \t]+{_NUM})*", re.IGNORECASE)
 # No value of any file here needs more digits; int() of a longer one is slow (CPython
 # refuses beyond 4300 digits anyway, with advice meant for programmers, not users).
 MAX_JSON_INT_DIGITS = 100
@@ -229,6 +234,16 @@ def read_label_image(path: str | Path, what: str = "label image") -> np.ndarray:
     return img.astype(np.int32)
 
 
+def label_ids(labels: np.ndarray) -> np.ndarray:
+    """The sorted distinct values of an integer label map ``[H, W]``, in its dtype:
+    ``np.unique(labels)``, by a histogram when the ids are small non-negative numbers (a
+    few times faster on a 640x480 map; the data loader does it for every image)."""
+    labels = np.asarray(labels)
+    if labels.size and labels.dtype.kind in "ui" and labels.min() >= 0 and labels.max() < 1 << 16:
+        return np.flatnonzero(np.bincount(labels.ravel())).astype(labels.dtype)
+    return np.unique(labels)
+
+
 def read_depth_mm(path: str | Path) -> np.ndarray:
     """uint16 depth png in millimetres -> ``[H, W] float32`` metres (0 stays 0 = no reading)."""
     img = _imread(path, cv2.IMREAD_ANYDEPTH, "depth image")
@@ -294,17 +309,18 @@ def check_size(arr: np.ndarray, size: tuple[int, int], path: str | Path, what: s
 
 
 def number_lines(path: str | Path, sep: str | None = None,
-                 columns: int | Sequence[int] | None = None) -> Iterator[tuple[int, list[float]]]:
+                 columns: int | Sequence[int] | None = None,
+                 lines: Sequence[tuple[int, str]] | None = None) -> Iterator[tuple[int, list[float]]]:
     """Yield ``(line_number, values)`` for every non-blank line of a numeric text file.
 
     ``sep`` splits fields (None = any whitespace). ``columns`` (an int or allowed ints)
     checks the field count. A field that is not an ASCII decimal number (``float()`` also
     takes Arabic-Indic or full-width digits and ``1_000``) or a wrong count raises
     :class:`DatasetError` naming ``file:line``. ``nan`` and ``inf`` parse (callers count
-    and skip them).
+    and skip them). ``lines``: the file's :func:`text_lines` when the caller has read them.
     """
     allowed = None if columns is None else ({columns} if isinstance(columns, int) else set(columns))
-    for lineno, line in text_lines(path, "annotation file"):
+    for lineno, line in (text_lines(path, "annotation file") if lines is None else lines):
         fields = [f.strip() for f in (line.split(sep) if sep else line.split())]
         if allowed is not None and len(fields) not in allowed:
             raise DatasetError(f"{path}:{lineno}: expected {' or '.join(map(str, sorted(allowed)))} "
@@ -323,21 +339,26 @@ def read_rectangles(path: str | Path, skips=None) -> tuple[np.ndarray, list[int]
     rest of the file is still read. A line count that is not a multiple of 4 raises
     :class:`DatasetError` naming the file and the incomplete rectangle's first line.
     """
-    rows = list(number_lines(path, columns=2))
-    if len(rows) % 4:
-        start = rows[len(rows) - len(rows) % 4][0]
-        raise DatasetError(f"{path}:{start}: truncated rectangle, {len(rows)} point lines "
+    lines = text_lines(path, "annotation file")
+    joined = "\n".join(line for _, line in lines)
+    if _TWO_NUMBER_LINES.fullmatch(joined):
+        # the usual file: one pass; float() is what parse_float applies after the same pattern
+        values = np.fromiter(map(float, joined.split()), np.float64).reshape(-1, 2)
+        linenos = [n for n, _ in lines]
+    else:                      # anything else line by line, which names the bad line
+        rows = list(number_lines(path, columns=2, lines=lines))
+        values = np.asarray([v for _, v in rows], np.float64).reshape(-1, 2)
+        linenos = [n for n, _ in rows]
+    if len(values) % 4:
+        start = linenos[len(values) - len(values) % 4]
+        raise DatasetError(f"{path}:{start}: truncated rectangle, {len(values)} point lines "
                            "is not a multiple of 4")
-    corners, starts = [], []
-    for i in range(0, len(rows), 4):
-        pts = [v for _, v in rows[i:i + 4]]
-        if any(math.isnan(x) or math.isinf(x) for p in pts for x in p):
-            if skips is not None:
-                skips.skip("rectangle with NaN/inf", f"{path}:{rows[i][0]}")
-            continue
-        corners.append(pts)
-        starts.append(rows[i][0])
-    return np.asarray(corners, np.float64).reshape(-1, 4, 2), starts
+    corners, starts = values.reshape(-1, 4, 2), linenos[::4]
+    finite = np.isfinite(corners).all(axis=(1, 2))
+    if skips is not None:
+        for i in np.flatnonzero(~finite):
+            skips.skip("rectangle with NaN/inf", f"{path}:{starts[i]}")
+    return corners[finite], [s for s, ok in zip(starts, finite) if ok]
 
 
 def read_rectangle_grasps(path: str | Path, size: tuple[int, int], skips: SkipCounter | None) -> np.ndarray:

@@ -298,7 +298,7 @@ class OCIDGrasp(io.ItemReader):
         """``(instance map [H, W] int32, instance ids, class ids)`` of one image, no grasps."""
         p = self.paths(index)
         inst = io.read_label_image(p["instances"], "instance mask")
-        ids = np.unique(inst)
+        ids = io.label_ids(inst)
         ids = ids[ids > 0]
         classes = self._instance_classes(p, ids, inst, (SkipCounter(), SkipCounter()))
         return inst, ids, classes
@@ -323,7 +323,7 @@ class OCIDGrasp(io.ItemReader):
             io.check_size(depth, size, p["depth"], "depth", p["rgb"])
         inst = io.read_label_image(p["instances"], "instance mask")
         io.check_size(inst, size, p["instances"], "instance mask", p["rgb"])
-        ids = np.unique(inst)
+        ids = io.label_ids(inst)
         ids = ids[ids > 0]
         classes = self._instance_classes(p, ids, inst, (skips, notes))
         grasps = self._grasps(p, list(ids), classes, inst, (skips, notes))
