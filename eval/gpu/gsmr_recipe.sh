@@ -10,7 +10,7 @@
 #       both on the SELECTION set (never the test set), AP at score 0.9 and 0.05 from one
 #       prediction; with AB_TEST=1 also on the test set (the headline is the recipe the
 #       selection set picks; the other's test figure is an ablation).
-#   bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
+#   [SPLIT=object] bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
 #       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore; on a
 #       fresh machine it renders the training set (TRAIN_SCENES, default 3000, seed 0) and the
 #       test set first and trains from scratch), then
@@ -33,6 +33,7 @@ t0=$(date +%s)
 stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
 TRAIN=/tmp/recipe_train; SEL=/tmp/recipe_sel; TEST=/tmp/recipe_test
 CONFIG=${RECIPE_CONFIG:-quick}; TRIALS=${TRIALS:-400}
+SPLIT=${SPLIT:-image}   # `continue` only: SPLIT=object trains and evaluates object-wise (no Table III, no composites)
 
 recipe_args() {   # the two recipes compared; everything else is the `quick` config
   case $1 in
@@ -41,8 +42,8 @@ recipe_args() {   # the two recipes compared; everything else is the `quick` con
   esac
 }
 
-evaluate() {   # WORKDIR DATA NAME: Tables I/II at the protocol threshold (0.9) and at 0.05, one prediction
-  python -m eval.gsmr --workdir "$1" --split image --data "$2" --test-split all_0 \
+evaluate() {   # WORKDIR DATA NAME: Tables I/II at the protocol threshold (0.9 / 0.7) and at 0.05, one prediction
+  python -m eval.gsmr --workdir "$1" --split "$SPLIT" --data "$2" --test-split all_0 \
       --out "$OUT/$3" --no-progress 2>&1 | quiet | grep -E "^(box|mask) |Table|queries|model:|threshold"
 }
 
@@ -54,7 +55,7 @@ render() {   # DIR SCENES SEED, skipped when a complete copy is already there (a
 }
 
 if [ "$MODE" = ab ]; then
-  AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-5500}
+  AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-5500}; SPLIT=image   # the A/B is image-wise
   render $TRAIN "$SCENES" 0; render $SEL "${SEL_SCENES:-100}" 2; render $TEST "${TEST_SCENES:-200}" 1
   stamp data
   # decay_at scaled so the schedule is exactly that of a TOTAL-step run (no decay inside AB)
@@ -79,16 +80,17 @@ EOF
   done
 else
   R=${2:?recipe}; MAXS=${3:-300}; TOTAL=${4:-5500}
-  WD=/tmp/runs/recipe_$R
+  WD=/tmp/runs/recipe_$R; [ "$SPLIT" = image ] || WD=/tmp/runs/recipe_${R}_$SPLIT
   # A machine that went cold since the `ab` call has no data: render it again (same seeds,
   # same files), so this mode alone is one whole run: render, train from scratch, evaluate.
   render $TRAIN "${TRAIN_SCENES:-3000}" 0; render $TEST "${TEST_SCENES:-200}" 1; stamp data
-  python -m train.gsmr --config "$CONFIG" --split image --data $TRAIN --workdir $WD --steps "$TOTAL" \
+  python -m train.gsmr --config "$CONFIG" --split "$SPLIT" --data $TRAIN --workdir $WD --steps "$TOTAL" \
       $(recipe_args $R) --set train.max_train_seconds="$MAXS" --no-progress 2>&1 | quiet | tail -4
-  cp $WD/metrics.jsonl "$OUT/metrics_$R.jsonl"
+  cp $WD/metrics.jsonl "$OUT/metrics_${R}_$SPLIT.jsonl"
   stamp trained
-  evaluate $WD $TEST "test_${R}"
+  evaluate $WD $TEST "test_${R}_$SPLIT"
   stamp evaluated
+  [ "$SPLIT" = image ] || exit 0
   python -m eval.sim_trials --grasps gsmr --workdir $WD --data $TEST --split all --trials "$TRIALS" --score-threshold 0.5 \
       --cpu-procs 16 --cross-check 100 --out "$OUT/table3" --compile-cache /tmp/jax_cache 2>&1 | quiet | tail -30
   stamp "table III"
