@@ -75,7 +75,6 @@ def test_no_flags_on_a_cpu_is_the_tiny_demonstration():
     assert demo and name == "tiny" and cfg["train"]["steps"] == DEMO["train.steps"]
 
 
-
 def test_no_flags_on_a_gpu_is_the_recipe_the_ab_chose(monkeypatch):
     # issue 15: `python -m train.gsmr` with no flags on a GPU runs the A/B's winner: the
     # quick model with AdamW (lr 2e-4, wd 0.05) on a 5,500-step schedule, image-wise
@@ -88,6 +87,7 @@ def test_no_flags_on_a_gpu_is_the_recipe_the_ab_chose(monkeypatch):
     assert (cfg["optim"]["name"], cfg["optim"]["lr"], cfg["optim"]["weight_decay"]) == ("adamw", 2e-4, 0.05)
     assert cfg["train"]["steps"] == 5500 and cfg["train"]["batch_size"] == 32
     assert cfg["dataset"]["split"] == "image"
+
 
 def _write_dataset(root: Path, held_out: list[int]) -> None:
     write_toy_ocid(root, scenes=6, k=3, validation_from=4, held_out=held_out)

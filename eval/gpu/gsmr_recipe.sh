@@ -38,7 +38,7 @@ SPLIT=${SPLIT:-image}   # `continue` only: SPLIT=object trains and evaluates obj
 recipe_args() {   # the two recipes compared; everything else is the `quick` config
   case $1 in
     sgd)   echo "--set optim.name=sgd" ;;            # lr 0.02, momentum 0.9, wd 1e-4, clip 5 (paper)
-    adamw) echo "--set optim.name=adamw --set optim.lr=0.0002 --set optim.weight_decay=0.05" ;;
+    adamw) echo "--set optim.name=adamw --set optim.lr=0.0002 --set optim.weight_decay=0.05" ;;   # = train/configs/gsmr_r18_adamw.py
   esac
 }
 
