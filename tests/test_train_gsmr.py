@@ -115,8 +115,12 @@ def test_training_data_image_and_object_wise(tmp_path):
 # --------------------------------------------------------------------------- acceptance
 @pytest.mark.slow
 def test_tiny_config_overfits_one_synthetic_scene(tmp_path, capsys):
-    """One rendered 160x128 scene (5 objects, 4 categories, one of them twice); 900 steps
-    of the tiny config on it; then the GSMR protocol (eval.gsmr) on the same image."""
+    """One rendered 160x128 scene (5 objects, 4 categories, one of them twice); 600 steps
+    of the tiny config on it; then the GSMR protocol (eval.gsmr) on the same image.
+
+    600, not the earlier 900, to keep the suite within its time: on the 2-core AVX2 machine
+    (2026-12-23) both 450 and 600 steps passed every assertion below with box AP 0.975,
+    AP50 1.0, GA50 1.0 and all 5 instances found (loss ratio 0.08 and 0.11)."""
     pytest.importorskip("mujoco")
     from sim.make_dataset import DatasetConfig, generate
     root = tmp_path / "scene"
@@ -129,14 +133,14 @@ def test_tiny_config_overfits_one_synthetic_scene(tmp_path, capsys):
     assert len(lines) == 1
     (root / "data_split" / "one.txt").write_text(lines[0] + "\n")
     wd = tmp_path / "run"
-    rc = gsmr.main(["--config", "tiny", "--data", str(root), "--workdir", str(wd), "--steps", "900",
+    rc = gsmr.main(["--config", "tiny", "--data", str(root), "--workdir", str(wd), "--steps", "600",
                     "--batch-size", "1", "--no-progress", "--set", "dataset.train_split=one",
                     "--set", "data.augment={}", "--set", "data.target_flip_prob=0.0",
                     "--set", "data.target_rotate_prob=0.0", "--set", "train.log_every=100",
-                    "--set", "train.checkpoint_every=900"])
+                    "--set", "train.checkpoint_every=600"])
     assert rc == 0
     rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
-    assert rows[-1]["step"] == 900 and rows[-1]["loss"] < 0.25 * rows[0]["loss"]
+    assert rows[-1]["step"] == 600 and rows[-1]["loss"] < 0.25 * rows[0]["loss"]
 
     import eval.gsmr as eg
     from jaxtog.data.ocid import OCIDGrasp
