@@ -372,16 +372,19 @@ def run(argv: Sequence[str] | None = None) -> dict:
     print(text)
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
-    note = picture_strip(groups, cfg, rows, outdir / f"sim_trials_{args.grasps}.png", args.pictures) \
-        if n_run and args.pictures > 0 else "no pictures"
-    print(note)
     result = {"grasps": args.grasps, "data": str(root), "split": args.split, "trial": describe_trial(cfg),
               "config": _jsonable(dataclasses.asdict(cfg)), "layouts": [dataclasses.asdict(g.layout) for g in groups],
               "summary": summary, "cross_check": agree, "backend": args.backend,
-              "times_s": {"requests": t_req, "build": t_build, "trials": t_run}, "pictures": note, "trials": rows}
+              "times_s": {"requests": t_req, "build": t_build, "trials": t_run}, "pictures": "not drawn yet",
+              "trials": rows}
     path = outdir / f"sim_trials_{args.grasps}.json"
+    # the results are on disk before the pictures are drawn: a failure there loses no trial
     path.write_text(json.dumps(_jsonable(result), indent=1))
     print(f"wrote {path}")
+    result["pictures"] = picture_strip(groups, cfg, rows, outdir / f"sim_trials_{args.grasps}.png", args.pictures) \
+        if n_run and args.pictures > 0 else "no pictures"
+    print(result["pictures"])
+    path.write_text(json.dumps(_jsonable(result), indent=1))
     return result
 
 

@@ -201,6 +201,22 @@ def test_cpu_backend_runs_the_whole_command_without_mjx(dataset, tmp_path):
     assert saved["backend"] == "cpu" and len(saved["trials"]) == len(res["trials"])
 
 
+
+def test_the_results_json_is_written_before_the_pictures_are_drawn(dataset, tmp_path, monkeypatch):
+    # an H200 run of 2026-12-23 lost its Table III JSON to a crash in the picture strip
+    import json
+    from eval import sim_trials as st
+
+    def fail(*a, **k):
+        assert (tmp_path / "sim_trials_gt.json").is_file()         # already written
+        raise RuntimeError("picture strip failed")
+    monkeypatch.setattr(st, "picture_strip", fail)
+    with pytest.raises(RuntimeError, match="picture strip failed"):
+        st.run(["--backend", "cpu", "--data", str(dataset), "--split", "all", "--trials", "2",
+                "--cpu-procs", "1", "--pictures", "1", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "sim_trials_gt.json").read_text())
+    assert saved["pictures"] == "not drawn yet" and saved["trials"]
+
 def test_bucket_layouts_merges_the_cheapest_pair_first():
     """Costs (4 + 3 box + 1.5 capsule + 0.5 sphere slots): A 12 boxes 40, B 1 box 2 capsules
     10, C 1 sphere 4.5. Extra cost of a union x trials: A+B 1110, A+C 200, B+C 45 -> B, C."""
