@@ -186,11 +186,13 @@ def train(det: Detector, config: Mapping[str, Any], workdir: str | Path, init_fr
     init_fn, loss_fn = make_model_fns(det, mcfg)
     seed = int(tc.get("seed", 0))
 
-    def make_batches(pi: int, pc: int):
-        return det.batches(reader, int(tc["batch_size"]), ecfg, seed=seed, process_index=pi, process_count=pc)
+    with loop.training_source(reader, workdir, tc) as source:
+        def make_batches(pi: int, pc: int):
+            return det.batches(source, int(tc["batch_size"]), ecfg, seed=seed, process_index=pi, process_count=pc)
 
-    return loop.train(workdir=workdir, config=config, init_fn=init_fn, loss_fn=loss_fn, make_batches=make_batches,
-                      input_fn=model_inputs(det.keys), init_from=init_from, progress=progress)
+        return loop.train(workdir=workdir, config=config, init_fn=init_fn, loss_fn=loss_fn,
+                          make_batches=make_batches, input_fn=model_inputs(det.keys), init_from=init_from,
+                          progress=progress)
 
 
 # ============================================================================ command line

@@ -149,10 +149,6 @@ def train(config: Mapping[str, Any], workdir: str | Path, init_from: str | Path 
     reader, cats = training_reader(root, ds.get("split", "image"), ds.get("train_split"))
     config["dataset"] = {**ds, "root": str(root), "train_split": str(reader.split_file),
                          "categories": list(cats), "num_images": len(reader)}
-    index = None
-    if ecfg.target_mode != "same":
-        print(f"indexing {len(reader)} images for target_mode={ecfg.target_mode!r} ...")
-        index = TargetIndex.build(len(reader), reader.__getitem__, needs_grasps=True)
     tc = config["train"]
     print(f"GSMR-CNN {mcfg.backbone} {mcfg.image_size[0]}x{mcfg.image_size[1]} ({mcfg.dtype}); "
           f"{len(reader)} training images from {root} ({ds.get('split', 'image')}-wise, {len(cats)} categories); "
@@ -160,14 +156,19 @@ def train(config: Mapping[str, Any], workdir: str | Path, init_from: str | Path 
           f"{tc['steps']} steps; workdir {workdir}")
     init_fn, loss_fn = make_model_fns(mcfg)
     seed = int(tc.get("seed", 0))
+    with loop.training_source(reader, workdir, tc) as source:
+        index = None
+        if ecfg.target_mode != "same":
+            print(f"indexing {len(source)} images for target_mode={ecfg.target_mode!r} ...")
+            index = TargetIndex.build(len(source), source.__getitem__, needs_grasps=True)
 
-    def make_batches(pi: int, pc: int) -> GSMRBatches:
-        return GSMRBatches(reader, int(tc["batch_size"]), ecfg, seed=seed, target_index=index,
-                           process_index=pi, process_count=pc)
+        def make_batches(pi: int, pc: int) -> GSMRBatches:
+            return GSMRBatches(source, int(tc["batch_size"]), ecfg, seed=seed, target_index=index,
+                               process_index=pi, process_count=pc)
 
-    return loop.train(workdir=workdir, config=config, init_fn=init_fn, loss_fn=loss_fn,
-                      make_batches=make_batches, input_fn=model_inputs, init_from=init_from,
-                      hooks=hooks, progress=progress)
+        return loop.train(workdir=workdir, config=config, init_fn=init_fn, loss_fn=loss_fn,
+                          make_batches=make_batches, input_fn=model_inputs, init_from=init_from,
+                          hooks=hooks, progress=progress)
 
 
 def parse_args(argv: Sequence[str] | None):

@@ -24,14 +24,16 @@ and ``metrics.jsonl`` loses the rows logged after it, so each step is logged onc
 Bad ``train`` / ``optim`` settings are a ConfigError naming the key (:func:`check_train_config`).
 
 Config sections read here (plain dicts): ``train`` (steps, batch_size, seed, log_every,
-checkpoint_every, keep_checkpoints, workers, prefetch, max_train_seconds) and ``optim``
+checkpoint_every, keep_checkpoints, workers, prefetch, max_train_seconds, decode_cache) and ``optim``
 (name, lr, momentum, weight_decay, clip_norm, warmup_steps, decay_at, decay_factor).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -47,6 +49,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from jaxtog import workdir as workdirs
 from jaxtog.configs import ConfigError, apply_override  # noqa: F401 -- apply_override re-exported
 from jaxtog.data.pipeline import Prefetcher, merge_skips
+from jaxtog.data.sample_cache import decoded_samples
 from jaxtog.workdir import read_metrics  # noqa: F401 -- re-exported (train.loop.read_metrics)
 
 
@@ -477,6 +480,23 @@ def _write_config(workdir: Path, config: Mapping[str, Any]) -> None:
     workdirs.write_config(workdir, config)
 
 
+@contextlib.contextmanager
+def training_source(reader: Any, workdir: str | Path, tc: Mapping[str, Any]):
+    """The samples a trainer's batches read: ``reader`` itself, or with
+    ``train.decode_cache`` true its samples decoded once (``train.workers`` processes) into
+    ``<workdir>/decoded-p<process index>`` and served memory-mapped
+    (:mod:`jaxtog.data.sample_cache`; the same samples, so the same batches). The folder
+    is removed when the block ends, however it ends; a resumed run decodes again."""
+    if not tc.get("decode_cache", False):
+        yield reader
+        return
+    folder = Path(workdir) / f"decoded-p{jax.process_index()}"
+    try:
+        yield decoded_samples(reader, folder, workers=int(tc.get("workers", 0)))
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 # --------------------------------------------------------------------------- config checks
 def _whole(tc: Mapping[str, Any], key: str, default: Any, low: int) -> None:
     v = tc.get(key, default)
@@ -487,7 +507,7 @@ def _whole(tc: Mapping[str, Any], key: str, default: Any, low: int) -> None:
 def check_train_config(config: Mapping[str, Any]) -> None:
     """ConfigError (a ValueError) naming the first bad ``train`` setting: ``steps``, ``batch_size``,
     ``log_every``, ``checkpoint_every``, ``keep_checkpoints`` integers >= 1, ``workers``
-    >= 0, ``max_train_seconds`` None or a positive number. Called by :func:`train`;
+    >= 0, ``decode_cache`` a bool, ``max_train_seconds`` None or a positive number. Called by :func:`train`;
     trainers call it before reading their data, so a bad flag fails at once."""
     tc = config.get("train")
     if not isinstance(tc, Mapping):
@@ -499,6 +519,8 @@ def check_train_config(config: Mapping[str, Any]) -> None:
     for key, default in (("log_every", 50), ("checkpoint_every", 1000), ("keep_checkpoints", 3)):
         _whole(tc, key, default, 1)
     _whole(tc, "workers", 0, 0)
+    if not isinstance(tc.get("decode_cache", False), bool):
+        raise ConfigError(f"train.decode_cache must be true or false, got {tc['decode_cache']!r}")
     ms = tc.get("max_train_seconds")
     if ms is not None and (isinstance(ms, bool) or not isinstance(ms, (int, float)) or not ms > 0):
         raise ConfigError(f"train.max_train_seconds must be None or a positive number, got {ms!r}")

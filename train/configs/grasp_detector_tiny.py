@@ -20,6 +20,7 @@ def get_config() -> dict:
     c = grasp_detector_default.get_config()
     c["model"] = model_section(tiny_grasp_rcnn_config())
     c["data"]["max_grasps"] = 64
-    c["train"].update(steps=200, batch_size=2, log_every=20, checkpoint_every=100, workers=0, prefetch="thread")
+    c["train"].update(steps=200, batch_size=2, log_every=20, checkpoint_every=100, workers=0,
+                      decode_cache=False, prefetch="thread")
     c["optim"].update(name="adam", lr=3e-3, weight_decay=0.0, warmup_steps=10, decay_at=0.7)
     return c

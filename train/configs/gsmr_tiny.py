@@ -25,7 +25,7 @@ def get_config() -> dict:
         rpn_pre_nms_topk=300, rpn_pre_nms_topk_test=300, rpn_post_nms_topk=64,
         roi_batch_per_image=32, fc_dim=128, mask_head_channels=32, mask_head_convs=2,
         max_detections=10, dtype="float32")
-    c["train"].update(steps=200, batch_size=2, log_every=20, checkpoint_every=100, workers=0,
+    c["train"].update(steps=200, batch_size=2, log_every=20, checkpoint_every=100, workers=0, decode_cache=False,
                       prefetch="thread")
     c["optim"].update(name="adam", lr=1.5e-3, weight_decay=0.0, warmup_steps=20, decay_at=0.7)
     return c

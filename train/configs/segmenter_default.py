@@ -32,6 +32,7 @@ def get_config() -> dict:
         "train": {
             "steps": 4000, "batch_size": 16, "seed": 0, "log_every": 50, "checkpoint_every": 1000,
             "keep_checkpoints": 2, "workers": 14, "prefetch": "process", "max_train_seconds": None,
+            "decode_cache": True,
         },
         "optim": {
             "name": "sgd", "lr": 0.02, "momentum": 0.9, "weight_decay": 1e-4, "clip_norm": 5.0, "warmup_steps": 500,

@@ -20,6 +20,7 @@ def get_config() -> dict:
     c = segmenter_default.get_config()
     c["model"] = model_section(tiny_mask_rcnn_config(anchor_scales=(16, 32, 64, 128, 256)))
     c["data"]["max_instances"] = 10
-    c["train"].update(steps=200, batch_size=2, log_every=20, checkpoint_every=100, workers=0, prefetch="thread")
+    c["train"].update(steps=200, batch_size=2, log_every=20, checkpoint_every=100, workers=0,
+                      decode_cache=False, prefetch="thread")
     c["optim"].update(name="adam", lr=1.5e-3, weight_decay=0.0, warmup_steps=20, decay_at=0.7)
     return c
