@@ -117,3 +117,18 @@ def test_budget_skips_what_would_not_finish():
     assert b.skip(10, "x") is None
     assert "needs ~100 s" in b.skip(100, "paper:all")
     assert bench_gsmr.Budget(None).skip(1e9, "y") is None
+
+
+def test_host_pipeline_is_timed_from_the_pngs_and_from_the_decoded_cache(tmp_path):
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_data_pipeline import write_toy_ocid
+    from train import gsmr
+    config = gsmr.load_config("tiny")
+    config["dataset"]["root"] = str(write_toy_ocid(tmp_path / "ds", scenes=3))
+    got = bench_gsmr.bench_pipeline(config, config["dataset"]["root"], batches=2)
+    assert got["png_reader"]["images_per_s"] > 0 and got["decoded_cache"]["images_per_s"] > 0
+    assert got["decoded_cache"]["build_s"] > 0
+    assert got["images_per_s"] == got["png_reader"]["images_per_s"]      # tiny: decode_cache off
+    assert not list(tmp_path.glob("**/decoded-p*"))                         # scratch removed
