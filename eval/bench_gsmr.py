@@ -329,42 +329,6 @@ def _detect_diff(a, b) -> float:
                      for k in ("boxes", "scores", "grasps")))
 
 
-def bench_pipeline(config: dict, root: str, batches: int) -> dict[str, Any]:
-    """Host input pipeline images/s on ``root`` with the config's workers, reading the PNGs
-    and then from the decoded-sample cache (``train.decode_cache``), side by side."""
-    import tempfile
-
-    from jaxtog.data.pipeline import GSMRBatches, Prefetcher
-    from train import gsmr, loop
-
-    mcfg = gsmr.model_config(config)
-    ecfg = gsmr.example_config(config, mcfg)
-    reader, _ = gsmr.training_reader(Path(root), config["dataset"].get("split", "image"),
-                                     config["dataset"].get("train_split"))
-    tc = config["train"]
-    out: dict[str, Any] = {"workers": int(tc.get("workers", 0)), "batches": batches}
-    for decode in (False, True):
-        t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory() as wd, \
-                loop.training_source(reader, wd, {**tc, "decode_cache": decode}) as source:
-            built = time.perf_counter() - t0
-            src = GSMRBatches(source, int(tc["batch_size"]), ecfg, seed=0)
-            with Prefetcher(src, workers=int(tc.get("workers", 0)), mode=tc.get("prefetch", "process")) as pf:
-                next(pf)                               # workers started, first batch out
-                t = time.perf_counter()
-                for _ in range(batches):
-                    next(pf)
-                dt = time.perf_counter() - t
-                transport = pf.transport
-        key = "decoded_cache" if decode else "png_reader"
-        out[key] = {"images_per_s": int(tc["batch_size"]) * batches / dt, "transport": transport,
-                    **({"build_s": built} if decode else {})}
-        print(f"host pipeline ({key}): {out[key]['images_per_s']:.0f} images/s"
-              + (f" after a {built:.1f} s decode pass" if decode else ""), flush=True)
-    out["images_per_s"] = out["decoded_cache" if tc.get("decode_cache") else "png_reader"]["images_per_s"]
-    return out
-
-
 # ============================================================================ plan
 def parse_plan(spec: str, default_config: str, defined: dict[str, tuple[str, ...]]) -> list[tuple[str, str, tuple]]:
     """``"base,all,@components,quick:all"`` -> ``[(config, variant, overrides), ...]`` in
@@ -602,6 +566,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["skipped"].append(result.pop("skipped_components"))
     add_comparisons(result)
     if args.data:
+        from eval.bench_pipeline import bench_pipeline
         result["pipeline"] = bench_pipeline(base_configs[first], args.data, args.pipeline_batches)
     result["wall_s"] = time.perf_counter() - t_start
     text = json.dumps(result)

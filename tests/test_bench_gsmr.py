@@ -127,8 +127,25 @@ def test_host_pipeline_is_timed_from_the_pngs_and_from_the_decoded_cache(tmp_pat
     from train import gsmr
     config = gsmr.load_config("tiny")
     config["dataset"]["root"] = str(write_toy_ocid(tmp_path / "ds", scenes=3))
-    got = bench_gsmr.bench_pipeline(config, config["dataset"]["root"], batches=2)
+    from eval.bench_pipeline import bench_pipeline
+    got = bench_pipeline(config, config["dataset"]["root"], batches=2)
     assert got["png_reader"]["images_per_s"] > 0 and got["decoded_cache"]["images_per_s"] > 0
     assert got["decoded_cache"]["build_s"] > 0
     assert got["images_per_s"] == got["png_reader"]["images_per_s"]      # tiny: decode_cache off
     assert not list(tmp_path.glob("**/decoded-p*"))                         # scratch removed
+
+
+def test_host_pipeline_command_line(tmp_path, capsys):
+    import json as _json
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_data_pipeline import write_toy_ocid
+    from eval import bench_pipeline
+    root = write_toy_ocid(tmp_path / "ds", scenes=3)
+    assert bench_pipeline.main(["--data", str(root), "--config", "tiny", "--batches", "1",
+                                "--set", "train.decode_cache=True"]) == 0
+    got = _json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert got["images_per_s"] == got["decoded_cache"]["images_per_s"] > 0
+    assert bench_pipeline.main(["--data", str(tmp_path / "nowhere"), "--config", "tiny"]) == 2
+    assert "nowhere" in capsys.readouterr().err
