@@ -100,3 +100,15 @@ def test_a_stale_format_is_refused(toy, tmp_path):
     np.savez(tmp_path / "dec" / "index.npz", **table)
     with pytest.raises(ValueError, match="format 99.*delete the folder"):
         DecodedSamples(tmp_path / "dec")
+
+
+def test_records_keep_empty_mask_stacks_and_affordance_masks():
+    from jaxtog.data.sample_cache import pack_sample, unpack_record
+    from jaxtog.data.schema import Sample
+    rng = np.random.default_rng(0)
+    aff = rng.random((3, 7, 9)) < 0.5                       # 63 pixels: not a multiple of 8
+    s = Sample(image=rng.integers(0, 255, (7, 9, 3), dtype=np.uint8), boxes=np.zeros((0, 4), np.float32),
+               category_ids=np.zeros(0, np.int32), category_names=[], grasps=np.zeros((0, 0, 5), np.float32),
+               grasp_valid=np.zeros((0, 0), bool), masks=np.zeros((0, 7, 9), bool), affordance_masks=aff,
+               depth=rng.random((7, 9)).astype(np.float32), meta={"path": "x.png"})
+    _same_sample(unpack_record(pack_sample(s), "here"), s)

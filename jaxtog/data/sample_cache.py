@@ -16,12 +16,13 @@ item once, as :class:`jaxtog.data.io.ItemReader` counts them), so ``report()`` i
 reader's report.
 
 The cache is a run's scratch: :func:`decoded_samples` builds it in a folder the caller owns
-(``train/loop.py`` uses ``<workdir>/decoded``) and the caller deletes it when training ends;
+(``train/loop.py`` uses ``<workdir>/decoded-p<process index>``) and the caller deletes it when training ends;
 a resumed run builds it again (one parallel pass over the data, seconds on 16 cores).
 """
 from __future__ import annotations
 
 import concurrent.futures as futures
+import dataclasses
 import multiprocessing
 import pickle
 import shutil
@@ -40,13 +41,13 @@ _MASK_FIELDS = ("masks", "affordance_masks")
 
 
 def pack_sample(sample: Sample) -> bytes:
-    """One record: the sample with its boolean mask stacks bit-packed."""
-    fields = {}
-    for f in ("image", "boxes", "category_ids", "category_names", "grasps", "grasp_valid", "depth", "meta"):
-        fields[f] = getattr(sample, f)
+    """One record: every field of the sample, its boolean mask stacks bit-packed."""
+    fields = {f.name: getattr(sample, f.name) for f in dataclasses.fields(Sample)}
     for f in _MASK_FIELDS:
-        m = getattr(sample, f)
-        fields[f] = None if m is None else (m.shape, np.packbits(m.reshape(m.shape[0], -1), axis=1))
+        m = fields[f]
+        if m is not None:
+            flat = m.reshape(m.shape[0], int(np.prod(m.shape[1:], dtype=np.int64)))   # N may be 0
+            fields[f] = (m.shape, np.packbits(flat, axis=1))
     return pickle.dumps((_SAMPLE, fields), protocol=5)
 
 
