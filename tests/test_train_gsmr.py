@@ -116,7 +116,8 @@ def test_training_data_image_and_object_wise(tmp_path):
 @pytest.mark.slow
 def test_tiny_config_overfits_one_synthetic_scene(tmp_path, capsys):
     """One rendered 160x128 scene (5 objects, 4 categories, one of them twice); 600 steps
-    of the tiny config on it; then the GSMR protocol (eval.gsmr) on the same image.
+    of the tiny config on it, read through the decoded-sample cache; then the GSMR protocol
+    (eval.gsmr) on the same image.
 
     600, not the earlier 900, to keep the suite within its time: on the 2-core AVX2 machine
     (2026-12-23) both 450 and 600 steps passed every assertion below with box AP 0.975,
@@ -137,8 +138,11 @@ def test_tiny_config_overfits_one_synthetic_scene(tmp_path, capsys):
                     "--batch-size", "1", "--no-progress", "--set", "dataset.train_split=one",
                     "--set", "data.augment={}", "--set", "data.target_flip_prob=0.0",
                     "--set", "data.target_rotate_prob=0.0", "--set", "train.log_every=100",
-                    "--set", "train.checkpoint_every=600"])
+                    "--set", "train.checkpoint_every=600", "--set", "train.decode_cache=True"])
     assert rc == 0
+    # trained from the decoded-sample cache (as the GPU configs do), which is gone afterwards
+    assert "decoded 1 samples once into" in capsys.readouterr().out
+    assert not list(wd.glob("decoded-p*"))
     rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 600 and rows[-1]["loss"] < 0.25 * rows[0]["loss"]
 
