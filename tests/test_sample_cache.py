@@ -13,6 +13,7 @@ from jaxtog.configs import ConfigError
 from jaxtog.data.io import DatasetError
 from jaxtog.data.ocid import OCIDGrasp
 from jaxtog.data.pipeline import ExampleConfig, GSMRBatches, Prefetcher
+from jaxtog.data import sample_cache
 from jaxtog.data.sample_cache import DecodedSamples, decoded_samples
 from train import loop
 
@@ -42,9 +43,12 @@ def toy(tmp_path):
 
 
 @pytest.mark.parametrize("workers", [0, 2])
-def test_decoded_samples_are_the_readers_and_errors_stay_errors(toy, tmp_path, workers):
-    plain, cached_reader = OCIDGrasp(toy, "training_0", load_depth=False), OCIDGrasp(toy, "training_0", load_depth=False)
+def test_decoded_samples_are_the_readers_and_errors_stay_errors(toy, tmp_path, workers, monkeypatch):
+    monkeypatch.setattr(sample_cache, "IMAGES_PER_PROCESS", 2)         # 5 images: 2 processes
+    plain = OCIDGrasp(toy, "training_0", load_depth=False)
+    cached_reader = OCIDGrasp(toy, "training_0", load_depth=False)
     cache = decoded_samples(cached_reader, tmp_path / "dec", workers=workers, log=None)
+    assert cache.num_parts == max(1, workers)
     assert len(cache) == len(plain) == 5
     for i in range(len(plain)):
         if i == 3:
@@ -62,6 +66,11 @@ def test_decoded_samples_are_the_readers_and_errors_stay_errors(toy, tmp_path, w
     # the build read every item once, so the report is that of a reader that read them all
     assert cache.report() == plain.report().replace(str(plain.root), str(cached_reader.root))
     assert "4/5 items read" in cache.report()
+
+
+def test_small_sets_are_read_in_this_process(toy, tmp_path):
+    cache = decoded_samples(OCIDGrasp(toy, "training_0", load_depth=False), tmp_path / "dec", workers=14, log=None)
+    assert cache.num_parts == 1                     # 5 images: no process would pay for its start
 
 
 def test_batches_from_the_cache_are_identical_also_in_worker_processes(toy, tmp_path):

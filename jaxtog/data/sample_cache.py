@@ -36,6 +36,7 @@ from jaxtog.data.io import DatasetError
 from jaxtog.data.schema import Sample, SkipCounter
 
 FORMAT_VERSION = 1
+IMAGES_PER_PROCESS = 200
 _ERROR, _SAMPLE = 0, 1
 _MASK_FIELDS = ("masks", "affordance_masks")
 
@@ -169,8 +170,9 @@ class DecodedSamples:
 def decoded_samples(reader: Any, folder: str | Path, workers: int = 0,
                     log=print) -> DecodedSamples:
     """Read every ``reader[i]`` once into ``folder`` (replacing what is there) and return
-    the :class:`DecodedSamples` over it. ``workers`` > 0 reads in that many spawned
-    processes (``reader`` must pickle); the reader's skip counters are filled either way.
+    the :class:`DecodedSamples` over it. ``workers`` > 0 reads in up to that many spawned
+    processes, one per :data:`IMAGES_PER_PROCESS` images at most (``reader`` must pickle);
+    the reader's skip counters are filled either way.
 
     Args:
       reader: a ``SampleSource`` (``len`` and ``[i] -> Sample``; a
@@ -184,10 +186,12 @@ def decoded_samples(reader: Any, folder: str | Path, workers: int = 0,
     folder.mkdir(parents=True)
     n = len(reader)
     t0 = time.perf_counter()
-    num_parts = max(1, min(int(workers), n)) if workers else 1
+    # A spawned process costs seconds to start (imports), ~100 images' reading: give each
+    # at least IMAGES_PER_PROCESS images, and read small sets in this process.
+    num_parts = max(1, min(int(workers), -(-n // IMAGES_PER_PROCESS)))
     chunks = np.array_split(np.arange(n), num_parts)
     paths = [str(folder / f"part-{k:03d}.bin") for k in range(num_parts)]
-    if workers:
+    if num_parts > 1:
         ctx = multiprocessing.get_context("spawn")      # the parent may run JAX threads
         with futures.ProcessPoolExecutor(num_parts, mp_context=ctx) as pool:
             results = list(pool.map(_write_part, [reader] * num_parts, chunks, paths))
