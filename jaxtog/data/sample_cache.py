@@ -73,9 +73,14 @@ def _error_record(e: DatasetError) -> bytes:
         return pickle.dumps((_ERROR, str(e)), protocol=5)
 
 
+def _has_counters(reader: Any) -> bool:
+    """Whether ``reader`` keeps :class:`jaxtog.data.io.ItemReader`'s skip/note counters."""
+    return hasattr(reader, "skips") and hasattr(reader, "notes") and hasattr(reader, "_counted")
+
+
 def _counters(reader: Any) -> dict | None:
     """The reader's skip/note counters as plain dicts (None for a reader without them)."""
-    if not hasattr(reader, "skips") or not hasattr(reader, "_counted"):
+    if not _has_counters(reader):
         return None
     return {"skips": (dict(reader.skips.counts), dict(reader.skips.examples)),
             "notes": (dict(reader.notes.counts), dict(reader.notes.examples)),
@@ -83,7 +88,7 @@ def _counters(reader: Any) -> dict | None:
 
 
 def _merge_counters(reader: Any, got: dict | None) -> None:
-    if got is None or _counters(reader) is None:
+    if got is None or not _has_counters(reader):
         return
     for name in ("skips", "notes"):
         mine = getattr(reader, name)
@@ -98,7 +103,7 @@ def _write_part(reader: Any, indices: Sequence[int], path: str) -> tuple[np.ndar
     """Read ``reader[i]`` for ``indices`` into the part file ``path``; returns (offsets,
     lengths, the reader's counters for these reads)."""
     offsets, lengths = np.zeros(len(indices), np.int64), np.zeros(len(indices), np.int64)
-    if _counters(reader) is not None:
+    if _has_counters(reader):
         # Count only these reads; items the caller's reader already counted stay uncounted
         # (_counted is kept), as ItemReader itself counts each item once.
         reader.skips, reader.notes = SkipCounter(), SkipCounter()
@@ -157,9 +162,6 @@ class DecodedSamples:
         o, ln = int(self.offset[index]), int(self.length[index])
         return unpack_record(memoryview(m)[o:o + ln], f"{self.folder} sample {index}")
 
-    def __iter__(self):
-        return (self[i] for i in range(len(self)))
-
     def report(self) -> str:
         """The reader's report (its counters were filled by the build)."""
         if self.reader is not None and hasattr(self.reader, "report"):
@@ -196,7 +198,7 @@ def decoded_samples(reader: Any, folder: str | Path, workers: int = 0,
         with futures.ProcessPoolExecutor(num_parts, mp_context=ctx) as pool:
             results = list(pool.map(_write_part, [reader] * num_parts, chunks, paths))
     else:
-        kept = (reader.skips, reader.notes) if _counters(reader) is not None else None
+        kept = (reader.skips, reader.notes) if _has_counters(reader) else None
         results = [_write_part(reader, chunks[0], paths[0])]
         if kept is not None:                            # _write_part counted afresh: put back the totals
             reader.skips, reader.notes = kept
