@@ -32,13 +32,14 @@ per-label metadata so simulated trials can execute exactly this grasp.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
 
 from sim.gripper import GripperConfig
-from sim.objects.primitives import (BOX, CAPSULE, SPHERE, GeomArray, column_extent, height_map,
-                                    signed_distance)
+from sim.objects.primitives import (BOX, CAPSULE, SPHERE, GeomArray, bounding_radius, column_extent,
+                                    height_map, signed_distance_by_geom)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,25 +103,23 @@ class Grasps3D:
 
 
 # --------------------------------------------------------------------------- 3D grasps
-def _seeds(ga: GeomArray, p: GripperParams):
+def _seeds(ga: GeomArray, p: GripperParams) -> tuple[np.ndarray, np.ndarray]:
     """Seed points [S, 2] and closing directions [S, 2] from every geom.
 
     Along long axes the seeds cycle through ``p.angle_offsets`` (one angle per point),
     round shapes get twelve directions at three offsets across the centre.
     """
     pts, dirs = [], []
-    offs = p.angle_offsets
-    turn = [(np.cos(off), np.sin(off)) for off in offs]      # scalar calls, as per seed before
+    offs = tuple(p.angle_offsets)
 
     def add_line(c, along, n, half_len, middle=False):
         n = np.asarray(n, np.float64) / math.hypot(n[0], n[1])
         k = max(1, int(round(2 * 0.9 * half_len / p.spacing)) + 1)
-        s = np.linspace(-0.9, 0.9, k) if k > 1 else np.zeros(1)
-        co, si = (np.array(v) for v in zip(*(turn[j % len(offs)] for j in range(k))))
+        s, co, si = _line_pattern(k, offs)
         pts.append(np.asarray(c, np.float64)[None, :] + (s * half_len)[:, None] * along[None, :])
         dirs.append(np.stack([co * n[0] - si * n[1], si * n[0] + co * n[1]], -1))
         if middle:      # every angle offset at the middle, square to the geom: a ring
-            co, si = (np.array(v) for v in zip(*turn))     # wall's radial pinches
+            _, co, si = _line_pattern(len(offs), offs)     # wall's radial pinches
             pts.append(np.repeat(np.asarray(c, np.float64)[None, :], len(offs), 0))
             dirs.append(np.stack([co * n[0] - si * n[1], si * n[0] + co * n[1]], -1))
 
@@ -134,7 +133,8 @@ def _seeds(ga: GeomArray, p: GripperParams):
     # it). A ball with a second geom (a pear's neck) swings about that line, and seeds
     # off to the far side of the neck dropped it: those stay at 0.3 r for the ball rule.
     lone_ball = len(ga.types) == 1 and ga.types[0] == SPHERE
-    for t, size, c, r in zip(ga.types, ga.size, ga.pos, ga.rot):
+    up_axis = np.argmax(np.abs(ga.rot[:, 2, :]), -1).tolist()     # each box's most vertical axis
+    for t, size, c, r, iz in zip(ga.types, ga.size, ga.pos, ga.rot, up_axis):
         if t == SPHERE:
             add_round(c[:2], size[0], p.max_round_offset if lone_ball else np.inf)
         elif t == CAPSULE:
@@ -146,7 +146,6 @@ def _seeds(ga: GeomArray, p: GripperParams):
             d = a_xy / na
             add_line(c[:2], d, (-d[1], d[0]), na * size[1])
         elif t == BOX:
-            iz = int(np.argmax(np.abs(r[2])))
             horiz = [i for i in range(3) if i != iz]
             for close, along in (horiz, horiz[::-1]):
                 if 2 * size[close] + 2 * p.margin > p.max_opening:
@@ -159,6 +158,21 @@ def _seeds(ga: GeomArray, p: GripperParams):
     if not pts:
         return np.zeros((0, 2)), np.zeros((0, 2))
     return np.concatenate(pts), np.concatenate(dirs)
+
+
+@functools.lru_cache(maxsize=256)
+def _line_pattern(k: int, offs: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``k`` seed positions along a line (fractions of its half length, -0.9..0.9) and
+    the cosine/sine of the angle offset each takes, cycling through ``offs``.
+
+    The same for every line of ``k`` seeds, so made once (read-only: shared).
+    """
+    s = np.linspace(-0.9, 0.9, k) if k > 1 else np.zeros(1)
+    turn = [(np.cos(off), np.sin(off)) for off in offs]      # scalar calls, as per seed before
+    co, si = (np.array(v) for v in zip(*(turn[j % len(offs)] for j in range(k))))
+    for a in (s, co, si):
+        a.flags.writeable = False
+    return s, co, si
 
 
 def _round_dirs():
@@ -290,11 +304,12 @@ def _geom_edge_thickness(ga: GeomArray, xy, lo, hi, cells: int = 3) -> np.ndarra
     if s_n == 0:
         return np.zeros(0)
     out = []
+    radius = bounding_radius(ga)
     for first in (lo, hi - cells + 1):
         cols = np.clip(first[:, None] + np.arange(cells)[None, :], 0, k_n - 1)        # [S, C]
         inside = (cols >= lo[:, None]) & (cols <= hi[:, None])
         pts = np.take_along_axis(xy, np.broadcast_to(cols[:, None, :, None], (s_n, l_n, cells, 2)), 2)
-        zlo, zhi = column_extent(ga, pts.reshape(-1, 2))
+        zlo, zhi = column_extent(ga, pts.reshape(-1, 2), radius)
         ext = np.nan_to_num(zhi - zlo, nan=0.0).max(-1).reshape(s_n, l_n, cells)
         out.append(np.where(inside[:, None, :], ext, 0.0).max((1, 2)))
     return np.minimum(*out)
@@ -362,6 +377,17 @@ def _first_of_duplicates(centre_xy, dirs, ok, pos_tol: float = 0.002, ang_tol: f
     return keep
 
 
+# _plate_contacts' sample pattern: M points along the closing axis (fractions of the
+# half span), 3 lines across the jaw (fractions of it) x 3 pad heights (m); rows are
+# (across, height) pairs, across = row // 3.
+_PLATE_T = np.linspace(-1, 1, 21)
+_PLATE_ACROSS = np.array([-0.45, 0.0, 0.45])
+_PLATE_DZ = np.array([-0.004, 0.0, 0.004])
+_PLATE_ROWS = np.stack(np.meshgrid(_PLATE_ACROSS, _PLATE_DZ, indexing="ij"), -1).reshape(9, 2)
+for _a in (_PLATE_T, _PLATE_ACROSS, _PLATE_DZ, _PLATE_ROWS):
+    _a.flags.writeable = False
+
+
 def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: GripperParams) -> dict:
     """Where two plates closing along ``dirs`` at ``grasp_z`` first touch the object.
 
@@ -374,18 +400,17 @@ def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: Grip
     geom_hi [N]`` (the geom each plate first touches).
     """
     n = len(centre_xy)
-    m = 21
+    m = len(_PLATE_T)
     half = width / 2 + 0.004
-    t = np.linspace(-1, 1, m)[None, :] * half[:, None]                          # [N, M]
-    a = np.array([-0.45, 0.0, 0.45])                                             # across the jaw
-    dz = np.array([-0.004, 0.0, 0.004])                                          # pad height
+    t = _PLATE_T[None, :] * half[:, None]                                        # [N, M]
+    a, dz = _PLATE_ACROSS, _PLATE_DZ                                            # across the jaw, pad height
     perp = np.stack([-dirs[:, 1], dirs[:, 0]], -1)
     xy = (centre_xy[:, None, None, None, :] + t[:, None, None, :, None] * dirs[:, None, None, None, :]
           + (a[None, :, None, None, None] * jaw[:, None, None, None, None]) * perp[:, None, None, None, :])
     z = np.broadcast_to((grasp_z[:, None, None, None] + dz[None, None, :, None]), (n, 3, 3, m))
     q = np.concatenate([np.broadcast_to(xy, (n, 3, 3, m, 2)), z[..., None]], -1)
-    per_geom = signed_distance(ga, q.reshape(-1, 3)).reshape(n, 9, m, -1)
-    sdf, geom = per_geom.min(-1), per_geom.argmin(-1)
+    by_geom = signed_distance_by_geom(ga, q.reshape(-1, 3))                       # [G, N * 9 * M]
+    sdf, geom = by_geom.min(0).reshape(n, 9, m), by_geom.argmin(0).reshape(n, 9, m)
     inside = sdf < 0
     rows_in = inside.any(-1)                                                     # [N, R]
     first = np.where(rows_in, np.argmax(inside, -1), 1)
@@ -393,13 +418,14 @@ def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: Grip
     good = rows_in.any(1) & (np.where(rows_in, first, m).min(1) > 0) & (np.where(rows_in, last, -1).max(1) < m - 1)
     first, last = np.clip(first, 1, m - 1), np.clip(last, 0, m - 2)
     # Sub-sample surface crossings by linear interpolation of the signed distance.
-    tt = np.broadcast_to(t[:, None, :], (n, 9, m))
+    # Samples are gathered by flat index (row r of grasp i starts at (9 i + r) m).
+    sdf_flat, t_flat = sdf.reshape(-1), t.reshape(-1)
+    row_start = np.arange(n * 9).reshape(n, 9) * m
+    t_start = np.arange(n)[:, None] * m
 
     def crossing(i_out, i_in):
-        s_out = np.take_along_axis(sdf, i_out[..., None], -1)[..., 0]
-        s_in = np.take_along_axis(sdf, i_in[..., None], -1)[..., 0]
-        t_out = np.take_along_axis(tt, i_out[..., None], -1)[..., 0]
-        t_in = np.take_along_axis(tt, i_in[..., None], -1)[..., 0]
+        s_out, s_in = sdf_flat[row_start + i_out], sdf_flat[row_start + i_in]
+        t_out, t_in = t_flat[t_start + i_out], t_flat[t_start + i_in]
         return t_out + (t_in - t_out) * s_out / np.maximum(s_out - s_in, 1e-12)
 
     t_first = np.where(rows_in, crossing(first - 1, first), np.inf)
@@ -411,7 +437,7 @@ def _plate_contacts(ga: GeomArray, centre_xy, dirs, width, grasp_z, jaw, p: Grip
     geom_hi = geom[rows, row_hi, last[rows, row_hi]]
     left = t_first <= lo[:, None] + p.pad_compliance                            # rows touching each plate
     right = t_last >= hi[:, None] - p.pad_compliance
-    coords = np.stack(np.meshgrid(a, dz, indexing="ij"), -1).reshape(9, 2)      # (across fraction, dz)
+    coords = _PLATE_ROWS                                                         # (across fraction, dz)
     pos = np.stack([coords[None, :, 0] * jaw[:, None], np.broadcast_to(coords[None, :, 1], (n, 9))], -1)
     d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)         # [N, R, R]
     pair = left[:, :, None] & right[:, None, :]
@@ -480,7 +506,8 @@ def _rod_pinch_ok(ga: GeomArray, geom_lo, geom_hi, span, p: GripperParams) -> np
     g_lo, g_hi = np.asarray(geom_lo, np.int64), np.asarray(geom_hi, np.int64)
 
     def thin_rod(g):
-        return np.isin(ga.types[g], (CAPSULE, SPHERE)) & (ga.size[g, 0] <= p.thin_rod_radius)
+        t = ga.types[g]
+        return ((t == CAPSULE) | (t == SPHERE)) & (ga.size[g, 0] <= p.thin_rod_radius)
 
     return ~(thin_rod(g_lo) & thin_rod(g_hi) & (np.asarray(span) > p.max_rod_span))
 
@@ -501,9 +528,9 @@ def _square_touch(t_first, lo, touching, jaw, p: GripperParams) -> np.ndarray:
     cannot slide off sideways); or the surface between the touching edge and the middle
     rises by at most ``tan(friction_cone)`` per unit across the jaw.
     """
-    side = np.arange(t_first.shape[1]) // 3                                     # 0 -, 1 middle, 2 +
-    t_n, t_m, t_p = (t_first[:, side == k].min(1) for k in (0, 1, 2))         # +inf: no object
-    mid = touching[:, side == 1].any(1)
+    # Rows 3k..3k+2 are side k (row // 3): 0 -, 1 middle, 2 +.
+    t_n, t_m, t_p = (t_first[:, 3 * k:3 * k + 3].min(1) for k in (0, 1, 2))   # +inf: no object
+    mid = touching[:, 3:6].any(1)
     pocket = np.isfinite(t_n) & np.isfinite(t_p) & (t_n < t_m) & (t_p < t_m)
     with np.errstate(invalid="ignore"):      # a plate that meets nothing: inf - inf, NaN fails
         slope = (t_m - lo) / (0.45 * jaw)

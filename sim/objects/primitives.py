@@ -156,31 +156,46 @@ def aabb(ga: GeomArray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --------------------------------------------------------------------------- queries
-def column_extent(ga: GeomArray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def column_extent(ga: GeomArray, xy: np.ndarray,
+                  radius: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Where vertical lines through ``xy [P, 2]`` cross each geom: ``(zlo, zhi) [P, G]``.
 
     NaN where a line misses a geom. Exact for all three types (a convex shape meets a
     line in one interval; a capsule is the union of two spheres and a finite cylinder).
+    ``radius`` is :func:`bounding_radius` of ``ga`` (pass it when calling often).
     """
     xy = np.asarray(xy, np.float64).reshape(-1, 2)
     p_n, g_n = xy.shape[0], len(ga)
     zlo = np.full((p_n, g_n), np.nan)
     zhi = np.full((p_n, g_n), np.nan)
-    radius = bounding_radius(ga)
+    if radius is None:
+        radius = bounding_radius(ga)
+    # Only lines within a geom's bounding circle can hit it ([P, G], all geoms at once:
+    # the same sums of squares as one geom at a time).
+    near = np.sum((xy[:, None, :] - ga.pos[None, :, :2]) ** 2, -1) <= radius ** 2
+    n_near = near.sum(0)
+    boxes = np.nonzero((ga.types == BOX) & (n_near > 0))[0]
+    if len(boxes):
+        lo, hi = _box_columns(xy, ga.pos[boxes], ga.rot[boxes], ga.size[boxes])      # [B, P]
+        m = near[:, boxes]
+        zlo[:, boxes] = np.where(m, lo.T, np.nan)
+        zhi[:, boxes] = np.where(m, hi.T, np.nan)
     for g in range(g_n):
-        t, size, c, r = ga.types[g], ga.size[g], ga.pos[g], ga.rot[g]
-        # Only lines within the geom's bounding circle can hit it.
-        near = np.nonzero(np.sum((xy - c[:2]) ** 2, -1) <= radius[g] ** 2)[0]
-        if len(near) == 0:
+        t = ga.types[g]
+        # A box met by one line only: a one-row matrix product takes another BLAS path
+        # (gemv, not gemm) whose last bits differ; redo it alone, as it always was.
+        if n_near[g] == 0 or (t == BOX and n_near[g] > 1):
             continue
-        pts = xy[near]
+        size, c, r = ga.size[g], ga.pos[g], ga.rot[g]
+        idx = np.nonzero(near[:, g])[0]
+        pts = xy[idx]
         if t == SPHERE:
             lo, hi = _sphere_column(pts, c, size[0])
         elif t == BOX:
             lo, hi = _box_column(pts, c, r, size)
         else:
             lo, hi = _capsule_column(pts, c, r[:, 2], size[0], size[1])
-        zlo[near, g], zhi[near, g] = lo, hi
+        zlo[idx, g], zhi[idx, g] = lo, hi
     return zlo, zhi
 
 
@@ -215,6 +230,35 @@ def _box_column(xy, c, r, half):
             t1, t2 = (-half[i] - o[:, i]) / e[i], (half[i] - o[:, i]) / e[i]
             tmin = np.maximum(tmin, np.minimum(t1, t2))
             tmax = np.minimum(tmax, np.maximum(t1, t2))
+    hit = ok & (tmin <= tmax)
+    return np.where(hit, tmin, np.nan), np.where(hit, tmax, np.nan)
+
+
+def _box_columns(xy, c, r, half):
+    """:func:`_box_column` of B boxes (``c [B, 3]``, ``r [B, 3, 3]``, ``half [B, 3]``) for
+    every point: ``(lo, hi) [B, P]``, bit for bit the same wherever ``P >= 2``.
+
+    One stacked matrix product runs one BLAS gemm per box, as the single-box version
+    does, and the slab test is the same elementwise arithmetic, only for all boxes at once.
+    """
+    b_n, p_n = len(c), len(xy)
+    w = np.empty((b_n, p_n, 3))
+    w[:, :, 0] = xy[None, :, 0] - c[:, 0:1]
+    w[:, :, 1] = xy[None, :, 1] - c[:, 1:2]
+    w[:, :, 2] = 0.0 - c[:, 2:3]
+    o = w @ r                                                            # [B, P, 3] box frames
+    e = r[:, 2, :]                                                       # [B, 3] e_z in box frames
+    tmin = np.full((b_n, p_n), -np.inf)
+    tmax = np.full((b_n, p_n), np.inf)
+    ok = np.ones((b_n, p_n), bool)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for i in range(3):
+            flat = (np.abs(e[:, i]) < 1e-12)[:, None]                    # ray parallel to the slab
+            oi, hi_, ei = o[:, :, i], half[:, i:i + 1], e[:, i:i + 1]
+            ok &= ~flat | (np.abs(oi) <= hi_)
+            t1, t2 = (-hi_ - oi) / ei, (hi_ - oi) / ei
+            tmin = np.where(flat, tmin, np.maximum(tmin, np.minimum(t1, t2)))
+            tmax = np.where(flat, tmax, np.minimum(tmax, np.maximum(t1, t2)))
     hit = ok & (tmin <= tmax)
     return np.where(hit, tmin, np.nan), np.where(hit, tmax, np.nan)
 
@@ -259,30 +303,65 @@ def _capsule_column(xy, c, axis, radius, half_len):
 
 def signed_distance(ga: GeomArray, q: np.ndarray) -> np.ndarray:
     """``[P, 3]`` points -> ``[P, G]`` signed distances to each geom (negative inside)."""
+    return signed_distance_by_geom(ga, q).T
+
+
+def signed_distance_by_geom(ga: GeomArray, q: np.ndarray) -> np.ndarray:
+    """:func:`signed_distance` laid out ``[G, P]`` (each geom's row contiguous).
+
+    The arithmetic of the per-geom formulas, to the last bit, on all geoms at once:
+    coordinates are kept as separate ``[G, P]`` planes (fast elementwise passes), the
+    3-vector norms are summed in :func:`dot3`'s order, and the points near each geom are
+    turned into its frame by one matrix product per geom, as before.
+    """
     q = np.asarray(q, np.float64).reshape(-1, 3)
-    out = np.empty((q.shape[0], len(ga)))
-    radius = bounding_radius(ga)
-    for g in range(len(ga)):
-        t, size, c, r = ga.types[g], ga.size[g], ga.pos[g], ga.rot[g]
-        # Far from the bounding sphere the distance to it is a (positive) lower bound,
-        # which is all a minimum over geoms needs there.
-        diff = q - c
-        dist = np.sqrt(np.einsum("pi,pi->p", diff, diff))
-        out[:, g] = dist - radius[g]
-        near = np.nonzero(dist <= radius[g])[0]
-        if len(near) == 0:
-            continue
-        local = diff[near] @ r
-        if t == SPHERE:
-            out[near, g] = dist[near] - size[0]
-        elif t == BOX:
-            d = np.abs(local) - size
-            dp = np.maximum(d, 0)
-            out[near, g] = np.sqrt(np.einsum("pi,pi->p", dp, dp)) + np.minimum(d.max(-1), 0)
-        else:
-            local[:, 2] -= np.clip(local[:, 2], -size[1], size[1])
-            out[near, g] = np.sqrt(np.einsum("pi,pi->p", local, local)) - size[0]
+    g_n = len(ga)
+    radius = bounding_radius(ga)[:, None]
+    # Far from the bounding sphere the distance to it is a (positive) lower bound,
+    # which is all a minimum over geoms needs there.
+    d = [q[None, :, i] - ga.pos[:, i:i + 1] for i in range(3)]                 # 3 x [G, P]
+    dist = np.sqrt(dot3(d, d))
+    out = dist - radius
+    near = dist <= radius
+    gi, pi = np.nonzero(near)                                                   # geom-major
+    if len(gi) == 0:
+        return out
+    starts = np.searchsorted(gi, np.arange(g_n + 1))
+    diff = np.stack([di[gi, pi] for di in d], -1)                              # [N, 3] near points
+    local = np.empty_like(diff)
+    for g in range(g_n):
+        s0, s1 = starts[g], starts[g + 1]
+        if s1 - s0 == 1:    # a one-row product is a gemv (other last bits): fresh row, as before
+            local[s0:s1] = diff[s0:s1].copy() @ ga.rot[g]
+        elif s1 > s0:
+            local[s0:s1] = diff[s0:s1] @ ga.rot[g]
+    size = ga.size[gi]
+    lx, ly, lz = local[:, 0], local[:, 1], local[:, 2]
+    types = ga.types[gi]
+    val = np.empty(len(gi))
+    sel = types == SPHERE
+    val[sel] = dist[gi[sel], pi[sel]] - size[sel, 0]
+    sel = types == BOX
+    if sel.any():
+        e = [np.abs(li[sel]) - size[sel, i] for i, li in enumerate((lx, ly, lz))]
+        ep = [np.maximum(ei, 0) for ei in e]
+        val[sel] = np.sqrt(dot3(ep, ep)) + np.minimum(np.maximum(np.maximum(e[0], e[1]), e[2]), 0)
+    sel = types == CAPSULE
+    if sel.any():
+        cz = lz[sel]
+        cz = cz - np.clip(cz, -size[sel, 1], size[sel, 1])
+        c3 = [lx[sel], ly[sel], cz]
+        val[sel] = np.sqrt(dot3(c3, c3)) - size[sel, 0]
+    out[gi, pi] = val
     return out
+
+
+def dot3(a, b) -> np.ndarray:
+    """``a . b`` of 3-vectors given as coordinate planes ``(x, y, z)``, summed as
+    ``np.einsum("pi,pi->p")`` sums three terms: ``(x*x' + z*z') + y*y'`` (its SIMD
+    pairs), so values match einsum on ``[P, 3]`` rows bit for bit
+    (tests/test_label_speed.py checks it)."""
+    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
 
 
 def surface_normal(ga: GeomArray, q: np.ndarray) -> np.ndarray:
@@ -338,10 +417,12 @@ class HeightMap:
         i = np.floor((xy[..., 1] - self.origin[1]) / self.cell).astype(np.int64)
         ny, nx = self.geom.shape
         inside = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
-        i, j = np.clip(i, 0, ny - 1), np.clip(j, 0, nx - 1)
-        geom = np.where(inside, self.geom[i, j], -1)
+        # One flat index into each raster: cheaper than indexing with (i, j) pairs.
+        flat = np.clip(i, 0, ny - 1) * nx + np.clip(j, 0, nx - 1)
+        geom = np.where(inside, self.geom.ravel().take(flat), -1)
         occ = geom >= 0
-        return (occ, np.where(occ, self.top[i, j], -np.inf), np.where(occ, self.bottom[i, j], np.inf), geom)
+        return (occ, np.where(occ, self.top.ravel().take(flat), -np.inf),
+                np.where(occ, self.bottom.ravel().take(flat), np.inf), geom)
 
 
 def height_map(ga: GeomArray, cell: float = 0.001, pad: float = 0.0) -> HeightMap:
@@ -353,28 +434,42 @@ def height_map(ga: GeomArray, cell: float = 0.001, pad: float = 0.0) -> HeightMa
     bottom = np.full((ny, nx), np.inf)
     geom = np.full((ny, nx), -1, np.int64)
     ext = geom_extents(ga)
+    radius = bounding_radius(ga)
+    # Cell bounds of every geom's bounding box, for all geoms at once.
+    ji0 = np.maximum(np.floor((ga.pos[:, :2] - ext[:, :2] - origin) / cell).astype(int), 0)
+    ji1 = np.minimum(np.ceil((ga.pos[:, :2] + ext[:, :2] - origin) / cell).astype(int), (nx, ny))
     for g in range(len(ga)):
-        glo, ghi = ga.pos[g] - ext[g], ga.pos[g] + ext[g]
-        j0, i0 = np.floor((glo[:2] - origin) / cell).astype(int)
-        j1, i1 = np.ceil((ghi[:2] - origin) / cell).astype(int)
-        j0, i0, j1, i1 = max(j0, 0), max(i0, 0), min(j1, nx), min(i1, ny)
+        (j0, i0), (j1, i1) = ji0[g].tolist(), ji1[g].tolist()
         if j1 <= j0 or i1 <= i0:
             continue
-        xs = origin[0] + (np.arange(j0, j1) + 0.5) * cell
-        ys = origin[1] + (np.arange(i0, i1) + 0.5) * cell
-        gx, gy = np.meshgrid(xs, ys)
-        pts = np.stack([gx.ravel(), gy.ravel()], -1)
-        cand = np.arange(len(pts))
-        if ga.types[g] == CAPSULE:
+        t_g, size, c, r = ga.types[g], ga.size[g], ga.pos[g], ga.rot[g]
+        grid = np.empty((i1 - i0, j1 - j0, 2))
+        grid[:, :, 0] = origin[0] + (np.arange(j0, j1) + 0.5) * cell
+        grid[:, :, 1] = (origin[1] + (np.arange(i0, i1) + 0.5) * cell)[:, None]
+        pts = grid.reshape(-1, 2)
+        if t_g == CAPSULE:
             # A vertical line meets a capsule iff it is within the radius of the axis
             # segment's shadow: a cheap 2D test that skips most of a slanted bounding box.
-            cand = cand[_segment_distance2(pts, ga.pos[g], ga.rot[g][:, 2], ga.size[g, 1]) <= ga.size[g, 0] ** 2]
+            cand = np.nonzero(_segment_distance2(pts, c, r[:, 2], size[1]) <= size[0] ** 2)[0]
+            pts_c = pts[cand]
+        else:
+            cand, pts_c = None, pts
+        # column_extent of this one geom, inlined: its bounding-circle test, then the
+        # exact column of the lines inside it.
+        near = np.nonzero(np.sum((pts_c - c[:2]) ** 2, -1) <= radius[g] ** 2)[0]
         zlo = np.full(len(pts), np.nan)
         zhi = np.full(len(pts), np.nan)
-        if len(cand):
-            lo_c, hi_c = column_extent(ga.subset([g]), pts[cand])
-            zlo[cand], zhi[cand] = lo_c[:, 0], hi_c[:, 0]
-        zlo, zhi = zlo.reshape(gx.shape), zhi.reshape(gx.shape)
+        if len(near):
+            sub = pts_c[near]
+            if t_g == SPHERE:
+                lo_c, hi_c = _sphere_column(sub, c, size[0])
+            elif t_g == BOX:
+                lo_c, hi_c = _box_column(sub, c, r, size)
+            else:
+                lo_c, hi_c = _capsule_column(sub, c, r[:, 2], size[0], size[1])
+            at = near if cand is None else cand[near]
+            zlo[at], zhi[at] = lo_c, hi_c
+        zlo, zhi = zlo.reshape(grid.shape[:2]), zhi.reshape(grid.shape[:2])
         hit = np.isfinite(zhi)
         t = top[i0:i1, j0:j1]
         better = hit & (zhi > t)
