@@ -56,6 +56,13 @@ def grasp_corners_text(g: np.ndarray) -> str:
     return (line * (len(flat) // 2)) % tuple(flat)
 
 
+def grasp_corners_blocks(g: np.ndarray) -> list[str]:
+    """:func:`grasp_corners_text` of each grasp alone, in order: the text of any subset of
+    ``g`` is the concatenation of its blocks (corners are computed row by row)."""
+    lines = grasp_corners_text(g).split("\n")
+    return ["\n".join(lines[i:i + 4]) + "\n" for i in range(0, len(lines) - 1, 4)]
+
+
 def fit_to_mask(grasps: np.ndarray, instance_map: np.ndarray, target_ids, margin_px) -> np.ndarray:
     """Widen image grasps whose jaws would land on the target's visible mask.
 

@@ -70,13 +70,13 @@ from jaxtog.affordances import AFFORDANCES
 from jaxtog.data.io import DatasetError
 from sim.dataset_config import DatasetConfig, instance_seed
 from sim.json_values import read_json
-from sim.label_images import (check_grasps, fit_to_mask, geom_luts, grasp_corners_text, part_code, project_grasps,
-                              subsample, written_grasps)
+from sim.label_images import (check_grasps, fit_to_mask, geom_luts, grasp_corners_blocks, part_code,
+                              project_grasps, subsample, written_grasps)
 from sim.labels import GripperParams, Grasps3D, object_grasps
 from sim.objects import CATEGORIES, class_id, get_category
 from sim.reference_db import write_reference_database
 from sim.scene import SceneSpec, build_scene
-from sim.scene_encoding import compact_json, depth_png_mm, png_bytes, round6, view_json
+from sim.scene_encoding import compact_json, depth_png_mm, png_bytes, rgb_png_bytes, round6, view_json
 
 # Files and labels of this version; bump it when either changes: the default dataset
 # cache is keyed on it, and an interrupted run only resumes into its own version.
@@ -263,24 +263,25 @@ def _label_view(spec, view, inst_map, part_map, grasps3d, rng, cfg, gripper):
 
 
 def _encode(cfg, index, spec, views, labelled, luts, inst_maps, part_maps):
-    import cv2
     _, cls_lut, _, aff_lut = luts
     files: dict[str, bytes] = {}
     files["labels.txt"] = (",".join(str(o.class_id) for o in spec.objects) + "\n").encode()
     common = compact_json({k: v for k, v in spec.to_json().items() if k not in ("view", "camera")})
     for view, vr in views.items():
         stem = f"{index:06d}_{view}"
-        files[f"rgb/{stem}.png"] = png_bytes(cv2.cvtColor(vr.rgb, cv2.COLOR_RGB2BGR), "rgb")
+        files[f"rgb/{stem}.png"] = rgb_png_bytes(vr.rgb)
         files[f"depth/{stem}.png"] = png_bytes(depth_png_mm(vr.depth), "depth")
         for sub, img in (("seg_mask_instances_combi", inst_maps[view]),
                          ("seg_mask_labeled_combi", vr.lookup(cls_lut)),
                          ("parts", part_maps[view]), ("affordance", vr.lookup(aff_lut))):
             files[f"{sub}/{stem}.png"] = png_bytes(img, "label")
         grasps, meta = labelled[view]
-        files[f"Annotations/{stem}.txt"] = grasp_corners_text(grasps).encode()
-        classes = np.array([m["class_id"] for m in meta], np.int64)
-        for c in sorted(set(classes.tolist())):
-            files[f"Annotations_per_class/{stem}/{c}/{stem}.txt"] = grasp_corners_text(grasps[classes == c]).encode()
+        blocks = grasp_corners_blocks(grasps)          # formatted once, joined per class
+        files[f"Annotations/{stem}.txt"] = "".join(blocks).encode()
+        classes = [m["class_id"] for m in meta]
+        for c in sorted(set(classes)):
+            files[f"Annotations_per_class/{stem}/{c}/{stem}.txt"] = "".join(
+                b for b, k in zip(blocks, classes) if k == c).encode()
         files[f"grasp_meta/{stem}.json"] = compact_json({"image": f"{stem}.png", "grasps": meta}).encode()
         files[f"scene/{stem}.json"] = view_json(common, spec, view).encode()
     return files
