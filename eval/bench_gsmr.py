@@ -218,7 +218,8 @@ def bench_variant(run: ConfigRun, variant: str, overrides: Sequence[str], args, 
     compiled = lowered.compile()
     t2 = time.perf_counter()
     n1 = cache_entries()
-    res.update(trace_s=t1 - t0, compile_s=t2 - t1, flops_per_image=(_flops(lowered.cost_analysis()) or 0) / run.batch_size)
+    flops, flops_source = step_flops(lowered)
+    res.update(trace_s=t1 - t0, compile_s=t2 - t1, flops_per_image=flops / run.batch_size, flops_source=flops_source)
     if n0 is not None:
         res["persistent_cache"] = "miss (cold): compiled and stored" if n1 > n0 else "hit (warm) or not stored"
     try:
@@ -266,6 +267,22 @@ def bench_variant(run: ConfigRun, variant: str, overrides: Sequence[str], args, 
                 compiled, (state, batch), args.profile, f"{run.name}_{variant}_train", args.profile_steps, carry=0)
     del compiled, lowered
     return res, state, mcfg
+
+
+def step_flops(lowered) -> tuple[float, str]:
+    """FLOPs of a lowered step and where the count came from.
+
+    XLA's cost analysis of the lowered module counts every op on the CPU, but on the GPU
+    (2026-12-24, H200) it returned no FLOPs, which left the table's fraction of peak empty.
+    Then the convolutions and dots are counted from the HLO text
+    (:func:`eval.profile_summary.matmul_costs`): 541.3 of the 544.1 GFLOP per image of a
+    ``paper`` step on the CPU, so a slight undercount, said in ``source``."""
+    from eval import profile_summary
+    xla = _flops(lowered.cost_analysis())
+    if xla:
+        return float(xla), "xla cost analysis"
+    mm = profile_summary.matmul_costs(lowered.as_text(dialect="hlo", debug_info=True))
+    return float(mm["flops"]), "conv + dot ops of the HLO (XLA's cost analysis gave none)"
 
 
 def res_median(times: Sequence[float]) -> float:

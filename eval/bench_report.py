@@ -152,6 +152,12 @@ def format_table(result: dict[str, Any]) -> str:
             if isinstance(v, dict) and "error" in v:
                 L.append(f"   {k}: {v['error'][:120]}")
     prof = [r for r in result.get("variants", []) if r.get("profile")]
+    for r in prof:
+        p = r["profile"]
+        if "span_ms_per_step" in p:
+            L.append(f"profile {r['config']}:{r['variant']} device timeline per step: ops {p['device_ms_per_step']:.1f} ms, "
+                     f"busy {p['busy_ms_per_step']:.1f}, span {p['span_ms_per_step']:.1f}, idle {p['idle_ms_per_step']:.1f} "
+                     f"(synced step {r['step']['median_ms']:.1f} ms)")
     if len(prof) >= 2:
         from eval.profile_summary import compare
         a, b = prof[0], prof[1]

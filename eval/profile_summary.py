@@ -205,36 +205,73 @@ def read_trace(trace_dir: Path) -> list[dict[str, Any]]:
     return out
 
 
-def op_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]) -> list[tuple[str, float]]:
-    """``(instruction, microseconds)`` of the op events of the module, from one line only
-    (GPU: the "XLA Ops" threads; else the thread that matches most time), so an op is
-    never counted twice (its kernels and its op event)."""
-    per_thread: dict[tuple[str, str], list[tuple[str, float]]] = collections.defaultdict(list)
+def op_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]
+              ) -> list[tuple[str, float, float]]:
+    """``(instruction, microseconds, start microseconds)`` of the op events of the module,
+    from one line only (GPU: the "XLA Ops" threads; else the thread that matches most
+    time), so an op is never counted twice (its kernels and its op event)."""
+    per_thread: dict[tuple[str, str], list[tuple[str, float, float]]] = collections.defaultdict(list)
     for e in events:
         name = e["name"]
         hlo = e["args"].get("hlo_op") if isinstance(e["args"], dict) else None
         key = hlo if hlo in instrs else (name if name in instrs else None)
         if key is not None:
-            per_thread[(e["process"], e["thread"])].append((key, e["dur_us"]))
+            per_thread[(e["process"], e["thread"])].append((key, e["dur_us"], e["ts"]))
     if not per_thread:
         return []
     xla_ops = [k for k in per_thread if "XLA Ops" in k[1]]
     if xla_ops:
         return [x for k in xla_ops for x in per_thread[k]]
-    best = max(per_thread, key=lambda k: sum(d for _, d in per_thread[k]))
+    best = max(per_thread, key=lambda k: sum(d for _, d, _ in per_thread[k]))
     return per_thread[best]
+
+
+def unmatched_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]) -> collections.Counter:
+    """Microseconds by name of the events on the GPU's "XLA Ops" lines that name no
+    instruction of the module (e.g. a command buffer's or another module's); they are in
+    no table of :func:`summarize`, so they are listed apart."""
+    out: collections.Counter = collections.Counter()
+    for e in events:
+        if "XLA Ops" not in e["thread"]:
+            continue
+        hlo = e["args"].get("hlo_op") if isinstance(e["args"], dict) else None
+        if hlo not in instrs and e["name"] not in instrs:
+            out[e["name"]] += e["dur_us"]
+    return out
+
+
+def busy_and_span(intervals: Sequence[tuple[float, float]]) -> tuple[float, float]:
+    """``(busy, span)`` of ``(start, duration)`` intervals: the length of their union (time
+    when at least one op ran; overlapping streams counted once) and first start to last end.
+    ``span - busy`` is time the device ran none of them: waits on the host (a while loop's
+    condition, a launch) or work the trace does not name."""
+    if not intervals:
+        return 0.0, 0.0
+    iv = sorted((float(t), float(t) + float(d)) for t, d in intervals)
+    busy, (cur_s, cur_e) = 0.0, iv[0]
+    for s0, e0 in iv[1:]:
+        if s0 > cur_e:
+            busy += cur_e - cur_s
+            cur_s, cur_e = s0, e0
+        else:
+            cur_e = max(cur_e, e0)
+    busy += cur_e - cur_s
+    return busy, max(e for _, e in iv) - iv[0][0]
 
 
 def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> dict[str, Any]:
     """Per-step device time by kind, source file, pass and op (microseconds -> ms)."""
     instrs = parse_hlo(hlo_text)
     comps = _by_computation(instrs)
-    evs = op_events(read_trace(trace_dir), instrs)
+    trace = read_trace(trace_dir)
+    evs = op_events(trace, instrs)
+    unmatched = unmatched_events(trace, instrs)
     steps = max(int(steps), 1)
     by_kind, by_file, by_pass, by_op, by_scope = (collections.Counter() for _ in range(5))
     meta: dict[str, tuple[str, str, str]] = {}
     nested = collections.Counter()
-    for name, dur in evs:
+    leaf: list[tuple[float, float]] = []
+    for name, dur, ts in evs:
         ins = instrs[name]
         if ins["opcode"] in CONTROL_OPS:
             # A loop's or call's event spans the op events of its body, which are counted.
@@ -244,6 +281,7 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
             src = _source(ins, comps)
             meta[name] = (classify(ins, comps), src, _module_path(ins["op_name"]))
         kind, src, mod = meta[name]
+        leaf.append((ts, dur))
         ms = dur / 1000.0 / steps
         by_kind[kind] += ms
         by_file[component(ins["op_name"])] += ms
@@ -252,10 +290,16 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
         by_scope[f"{scope(ins['op_name'])} ({'bwd' if backward else 'fwd'})"] += ms
         by_op[name] += ms
     total = sum(by_kind.values())
+    busy, span = busy_and_span(leaf)
     ops = [{"op": n, "ms": round(t, 3), "share": t / total if total else 0.0, "kind": meta[n][0],
             "source": meta[n][1], "module": meta[n][2]} for n, t in by_op.most_common(top)]
     rnd = lambda c: {k: round(v, 3) for k, v in c.most_common()}
     return {"device_ms_per_step": round(total, 3), "op_events": len(evs), "steps": steps,
+            # The op sum alone hid 32 of a 79 ms step (H200, 2026-12-24): busy vs span tells
+            # idle device time from ops that overlap.
+            "busy_ms_per_step": round(busy / 1000.0 / steps, 3), "span_ms_per_step": round(span / 1000.0 / steps, 3),
+            "idle_ms_per_step": round((span - busy) / 1000.0 / steps, 3),
+            "unmatched_ms_per_step": {k: round(v / 1000.0 / steps, 3) for k, v in unmatched.most_common(8)},
             "by_kind_ms": rnd(by_kind), "by_component_ms": rnd(by_file), "loops_ms": rnd(nested),
             "by_pass_ms": rnd(by_pass), "by_scope_ms": rnd(by_scope), "top_ops": ops}
 
@@ -265,6 +309,12 @@ def format_summary(s: dict[str, Any], title: str = "profile") -> str:
     tot = s["device_ms_per_step"] or 1e-9
     lines = [f"== {title}: {s['device_ms_per_step']:.2f} ms of op time per step "
              f"({s['op_events']} op events over {s['steps']} steps)"]
+    if "span_ms_per_step" in s:
+        lines.append(f"   device timeline per step: span {s['span_ms_per_step']:.2f} ms (first op to last), "
+                     f"busy {s['busy_ms_per_step']:.2f} ms, idle {s['idle_ms_per_step']:.2f} ms")
+    if s.get("unmatched_ms_per_step"):
+        lines.append("   on the op lines but naming no instruction: "
+                     + ", ".join(f"{k} {v:.2f} ms" for k, v in s["unmatched_ms_per_step"].items()))
     for key, label in (("by_kind_ms", "kind"), ("by_pass_ms", "pass"), ("by_component_ms", "component"),
                        ("by_scope_ms", "scope")):
         lines.append(f"-- by {label}")
