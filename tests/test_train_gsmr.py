@@ -83,7 +83,14 @@ def test_no_flags_on_a_gpu_is_the_recipe_the_ab_chose(monkeypatch):
     cfg, name, demo = gsmr.build_config(gsmr.parse_args([]))
     quick = gsmr.load_config("quick")
     assert not demo and name == "r18_adamw"
-    assert cfg["model"] == quick["model"] and cfg["data"] == quick["data"]
+    # the quick model, plus the four switches that compute the same function (issue 14;
+    # quick and paper keep the reference path as the benchmark's base)
+    switches = dict(norm_impl="fused", roi_align_impl="gather_f32", nms_impl="packed", proposal_topk="per_level")
+    assert cfg["model"] == {**quick["model"], **switches} and cfg["data"] == quick["data"]
+    model = gsmr.model_config(cfg)
+    assert (model.norm_impl, model.roi_align_impl, model.nms_impl, model.proposal_topk) == tuple(switches.values())
+    reference = gsmr.model_config(quick)
+    assert (reference.norm_impl, reference.nms_impl) == ("flax", "fixed_point")
     assert (cfg["optim"]["name"], cfg["optim"]["lr"], cfg["optim"]["weight_decay"]) == ("adamw", 2e-4, 0.05)
     assert cfg["train"]["steps"] == 5500 and cfg["train"]["batch_size"] == 32
     assert cfg["dataset"]["split"] == "image"

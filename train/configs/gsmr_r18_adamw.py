@@ -10,6 +10,13 @@ test set): box AP 7.8 vs 3.7 at score 0.9, 17.5 vs 11.7 at 0.05, after 1,000 ste
 (H200, 2026-12-23, ``AB_TEST=1 bash eval/gpu/gsmr_recipe.sh ab 1000 3000 5500``). The
 README's measured figures are of this schedule stopped by time at step 3,733 (before the
 decay); the full 5,500 steps (about 8 minutes at ~370 images/s) were not yet measured.
+
+It also turns on the four speed switches that compute the same function (fused GroupNorm,
+float32-accumulating RoIAlign backward, packed NMS, per-level proposal top-k): ``quick``
+trained 456 -> 619 images/s with them (1.36x, H200, 2026-12-24, ``python -m
+eval.bench_gsmr --variants quick:base,quick:all``), its loss over 5 steps within 3.8e-4 of the
+reference path. ``paper`` and ``quick`` keep the reference implementations, as the
+benchmark's ``base``.
 """
 from train.configs import gsmr_quick
 
@@ -18,4 +25,5 @@ def get_config() -> dict:
     c = gsmr_quick.get_config()
     c["train"].update(steps=5500, checkpoint_every=500)
     c["optim"].update(name="adamw", lr=2e-4, weight_decay=0.05)
+    c["model"].update(norm_impl="fused", roi_align_impl="gather_f32", nms_impl="packed", proposal_topk="per_level")
     return c
