@@ -334,6 +334,20 @@ def bench_detect(mcfg, state, iters: int, bf16_params: bool = False, profile: tu
         jax.block_until_ready(detect(variables, scene, target))
         times.append(time.perf_counter() - t)
     res = {"latency": spread(times), "compile_s": t_compile, "params": "cast once" if bf16_params else "float32"}
+    # The target embedded once (GSMRPredictor.embed_target): a scene's detect without the
+    # target's pyramid, as when one target is searched for in many scenes.
+    codes = jax.block_until_ready(jax.jit(lambda v, t: model.apply(v, t, method=GSMRCNN.embed_target))(variables, target))
+    t0 = time.perf_counter()
+    cached = jax.jit(lambda v, s, c: model.apply(v, s, c, method=GSMRCNN.detect_embedded)
+                     ).lower(variables, scene, codes).compile()
+    t_cached = time.perf_counter() - t0
+    jax.block_until_ready(cached(variables, scene, codes))
+    times = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        jax.block_until_ready(cached(variables, scene, codes))
+        times.append(time.perf_counter() - t)
+    res["cached_target"] = {"latency": spread(times), "compile_s": t_cached}
     if profile:
         from eval import profile_summary
         _, res["profile"] = profile_summary.profile_calls(detect, (variables, scene, target), profile[0], profile[1], 10)

@@ -128,6 +128,11 @@ def format_table(result: dict[str, Any]) -> str:
             lt = d["latency"]
             L.append(f"{name:<30s}{lt['median_ms']:10.2f} [{lt['p10_ms']:.2f}-{lt['p90_ms']:.2f}]{'':>4s}"
                      f"{d['compile_s']:10.1f}  {_f(d.get('max_abs_diff_vs_float32'), '{:.2e}')}")
+            if "cached_target" in d:
+                ct = d["cached_target"]
+                lt = ct["latency"]
+                L.append(f"{'  target embedded once':<30s}{lt['median_ms']:10.2f} [{lt['p10_ms']:.2f}-{lt['p90_ms']:.2f}]"
+                         f"{'':>4s}{ct['compile_s']:10.1f}")
     comp = result.get("components", {})
     if comp:
         L.append("levers alone (paper shapes; ms, median of synced calls)")

@@ -27,6 +27,7 @@ network.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -248,6 +249,29 @@ def _jitted_detect(model: Any):
     return _DETECT_CACHE[key]
 
 
+def _jitted_method(model: Any, method: str):
+    """One jitted ``model.<method>`` per (hashable, equal) model, as :func:`_jitted_detect`."""
+    try:
+        hash(model)
+        key = (model, method)
+    except TypeError:
+        key = (id(model), method)
+    if key not in _DETECT_CACHE:
+        fn = getattr(type(model), method)
+        _DETECT_CACHE[key] = jax.jit(lambda v, *a: model.apply(v, *a, method=fn))
+    return _DETECT_CACHE[key]
+
+
+@dataclasses.dataclass(frozen=True)
+class TargetEmbedding:
+    """Targets embedded once (:meth:`GSMRPredictor.embed_targets`): per FPN level the
+    pooled target features ``[N, 1, 1, C] float32`` on the device. Pass it where a
+    predictor takes targets; N = 1 serves every scene of a batch."""
+
+    codes: Mapping[str, jax.Array]
+    count: int
+
+
 class GSMRPredictor:
     """Jitted GSMR-CNN inference: ``predict`` one (scene, target), ``predict_batch`` many.
 
@@ -309,17 +333,40 @@ class GSMRPredictor:
         """Model inputs ``([B, H, W, 3], [B, T, T, 3], scale [B])`` from raw images."""
         if len(scenes) != len(targets):
             raise ValueError(f"{len(scenes)} scenes but {len(targets)} targets")
+        s_in, scales = self.prepare_scenes(scenes)
+        return s_in, self.prepare_targets(targets), scales
+
+    def prepare_scenes(self, scenes: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """``([B, H, W, 3] uint8, scale [B])``: the scenes letterboxed to the model's size."""
         if len(scenes) == 0:
             raise ValueError("predict_batch needs at least one scene")
-        s_in, t_in, scales = [], [], []
-        for i, (s, t) in enumerate(zip(scenes, targets)):
-            s = _check_image(s, f"scene {i}")
-            t = _check_image(t, f"target {i}")
-            fitted, scale = letterbox(s, self.image_size)
+        s_in, scales = [], []
+        for i, s in enumerate(scenes):
+            fitted, scale = letterbox(_check_image(s, f"scene {i}"), self.image_size)
             s_in.append(fitted)
             scales.append(scale)
-            t_in.append(prepare_target(t, self.target_size, self.target_fill))
-        return np.stack(s_in), np.stack(t_in), np.asarray(scales, np.float32)
+        return np.stack(s_in), np.asarray(scales, np.float32)
+
+    def prepare_targets(self, targets: Sequence[np.ndarray]) -> np.ndarray:
+        """``[N, T, T, 3] uint8``: the targets padded square and resized, as in training."""
+        if len(targets) == 0:
+            raise ValueError("needs at least one target")
+        return np.stack([prepare_target(_check_image(t, f"target {i}"), self.target_size, self.target_fill)
+                         for i, t in enumerate(targets)])
+
+    def embed_targets(self, targets: Sequence[np.ndarray]) -> TargetEmbedding:
+        """Embed N target images once (their pyramid runs here, not in every later call);
+        pass the result as ``targets`` to :meth:`predict`, :meth:`predict_batch` or
+        :meth:`dispatch`. The detections are those of the images themselves."""
+        if not hasattr(self.model, "embed_target"):
+            raise TypeError(f"{type(self.model).__name__} has no embed_target: it cannot cache targets")
+        t_in = self.prepare_targets(targets)
+        codes = _jitted_method(self.model, "embed_target")(self.variables, t_in)
+        return TargetEmbedding(codes, int(t_in.shape[0]))
+
+    def embed_target(self, target: np.ndarray) -> TargetEmbedding:
+        """One target image ``[t, t', 3] uint8`` embedded once (see :meth:`embed_targets`)."""
+        return self.embed_targets([target])
 
     def dispatch(self, scenes: Sequence[np.ndarray] | np.ndarray,
                  targets: Sequence[np.ndarray] | np.ndarray, return_logits: bool = False,
@@ -331,8 +378,15 @@ class GSMRPredictor:
             raise ValueError(f"predict_batch needs same-size scenes, got sizes {sorted(sizes)}; "
                              "call it per size (or use predict)")
         (h, w), = sizes
-        s_in, t_in, scales = self.prepare(scenes, targets)
-        det = self._detect(self.variables, s_in, t_in)
+        if isinstance(targets, TargetEmbedding):
+            if targets.count not in (1, len(scenes)):
+                raise ValueError(f"{len(scenes)} scenes but a TargetEmbedding of {targets.count} targets "
+                                 "(give one per scene, or one for all)")
+            s_in, scales = self.prepare_scenes(scenes)
+            det = _jitted_method(self.model, "detect_embedded")(self.variables, s_in, dict(targets.codes))
+        else:
+            s_in, t_in, scales = self.prepare(scenes, targets)
+            det = self._detect(self.variables, s_in, t_in)
         out = self._map(det, scales, height=int(h), width=int(w), threshold=MASK_THRESHOLD,
                         with_logits=bool(return_logits), pack=bool(packed_masks))
         return PendingPrediction(out)
@@ -344,7 +398,8 @@ class GSMRPredictor:
 
         Args:
           scenes: ``[B, h, w, 3] uint8`` (or a list of same-size images).
-          targets: ``[B, t, t', 3] uint8`` or a list of any-size target images.
+          targets: ``[B, t, t', 3] uint8`` or a list of any-size target images, or a
+            :class:`TargetEmbedding` of B targets or of one for every scene.
           return_logits: also return ``mask_logits [B, D, M, M]`` (box frame).
           packed_masks: return ``masks_packed [B, D, h, ceil(w / 8)] uint8`` (see
             :func:`unpack_masks`) instead of ``masks`` -- 8x less host memory.
@@ -355,12 +410,16 @@ class GSMRPredictor:
         """
         return self.dispatch(scenes, targets, return_logits, packed_masks).result()
 
-    def predict(self, scene: np.ndarray, target: np.ndarray, return_logits: bool = False
+    def predict(self, scene: np.ndarray, target: "np.ndarray | TargetEmbedding", return_logits: bool = False
                 ) -> dict[str, np.ndarray]:
-        """One scene ``[h, w, 3] uint8`` and target ``[t, t', 3] uint8`` -> ``boxes [D, 4]``,
-        ``scores [D]``, ``masks [D, h, w] bool``, ``grasps [D, 5]``, ``num_valid`` (int),
-        optional ``mask_logits [D, M, M]``; the scene's pixels (see :meth:`predict_batch`)."""
-        out = self.predict_batch([scene], [target], return_logits=return_logits)
+        """One scene ``[h, w, 3] uint8`` and target ``[t, t', 3] uint8`` (or one embedded
+        with :meth:`embed_target`) -> ``boxes [D, 4]``, ``scores [D]``, ``masks [D, h, w]
+        bool``, ``grasps [D, 5]``, ``num_valid`` (int), optional ``mask_logits [D, M, M]``;
+        the scene's pixels (see :meth:`predict_batch`)."""
+        if isinstance(target, TargetEmbedding) and target.count != 1:
+            raise ValueError(f"predict takes one target; this TargetEmbedding has {target.count}")
+        targets = target if isinstance(target, TargetEmbedding) else [target]
+        out = self.predict_batch([scene], targets, return_logits=return_logits)
         res = {k: v[0] for k, v in out.items()}
         res["num_valid"] = int(res["num_valid"])
         return res
@@ -385,6 +444,6 @@ def trim(det: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: (v if k == "num_valid" else np.asarray(v)[:n]) for k, v in det.items()}
 
 
-__all__ = ["GSMRPredictor", "PendingPrediction", "letterbox", "prepare_target", "boxes_to_input", "grasps_to_input",
+__all__ = ["GSMRPredictor", "PendingPrediction", "TargetEmbedding", "letterbox", "prepare_target", "boxes_to_input", "grasps_to_input",
            "paste_mask_probs", "paste_masks", "unpack_masks", "map_detections",
            "read_workdir_config", "model_config_from", "restore_variables", "trim", "MASK_THRESHOLD"]

@@ -46,7 +46,7 @@ from jaxtog.models.detector import (CORE_LOSS_NAMES, HEAD_LEVELS, STRIDES, MaskD
 from jaxtog.models.fpn import LEVELS
 from jaxtog.models.heads import GraspHead
 from jaxtog.models.sampling import grasp_targets
-from jaxtog.models.siamese import SiameseFusion
+from jaxtog.models.siamese import SiameseFusion, target_code
 
 LOSS_NAMES = CORE_LOSS_NAMES + ("mask", "grasp")
 DEFAULT_LOSS_WEIGHTS = {"rpn_class": 2.0, "rpn_box": 0.1, "class": 2.0, "box": 0.5,
@@ -169,6 +169,18 @@ class GSMRCNN(MaskDetector):
           invalid slots zero.
         """
         return self.detect_features(self.features(scene, target), scene.shape[1:3], score_threshold)
+
+    def embed_target(self, target: jax.Array) -> dict[str, jax.Array]:
+        """``target [B, T, T, 3] uint8`` -> per level ``[B, 1, 1, C] float32``: the pooled
+        target pyramid, all that the fusion reads of a target. Embed a target once, then
+        :meth:`detect_embedded` many scenes without running its pyramid again."""
+        pyr = self.pyramid(target)
+        return {l: target_code(pyr[l]) for l in self.fusion.levels}
+
+    def detect_embedded(self, scene: jax.Array, codes: dict[str, jax.Array], score_threshold: float | None = None):
+        """:meth:`detect` with the target given by :meth:`embed_target`'s ``codes``
+        (batch B or 1, broadcast over the scenes); the same outputs."""
+        return self.detect_features(self.fusion(self.pyramid(scene), codes=codes), scene.shape[1:3], score_threshold)
 
 
 # ---------------------------------------------------------------------- helpers
