@@ -186,17 +186,20 @@ def column_extent(ga: GeomArray, xy: np.ndarray,
         # (gemv, not gemm) whose last bits differ; redo it alone, as it always was.
         if n_near[g] == 0 or (t == BOX and n_near[g] > 1):
             continue
-        size, c, r = ga.size[g], ga.pos[g], ga.rot[g]
         idx = np.nonzero(near[:, g])[0]
-        pts = xy[idx]
-        if t == SPHERE:
-            lo, hi = _sphere_column(pts, c, size[0])
-        elif t == BOX:
-            lo, hi = _box_column(pts, c, r, size)
-        else:
-            lo, hi = _capsule_column(pts, c, r[:, 2], size[0], size[1])
-        zlo[idx, g], zhi[idx, g] = lo, hi
+        zlo[idx, g], zhi[idx, g] = _geom_column(t, xy[idx], ga.pos[g], ga.rot[g], ga.size[g])
     return zlo, zhi
+
+
+def _geom_column(t: int, pts: np.ndarray, c: np.ndarray, r: np.ndarray, size: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi) [N]``: where vertical lines through ``pts [N, 2]`` enter and leave one
+    geom of type ``t`` (centre ``c``, rotation ``r [3, 3]``, MuJoCo ``size``); NaN if missed."""
+    if t == SPHERE:
+        return _sphere_column(pts, c, size[0])
+    if t == BOX:
+        return _box_column(pts, c, r, size)
+    return _capsule_column(pts, c, r[:, 2], size[0], size[1])
 
 
 def bounding_radius(ga: GeomArray) -> np.ndarray:
@@ -460,13 +463,7 @@ def height_map(ga: GeomArray, cell: float = 0.001, pad: float = 0.0) -> HeightMa
         zlo = np.full(len(pts), np.nan)
         zhi = np.full(len(pts), np.nan)
         if len(near):
-            sub = pts_c[near]
-            if t_g == SPHERE:
-                lo_c, hi_c = _sphere_column(sub, c, size[0])
-            elif t_g == BOX:
-                lo_c, hi_c = _box_column(sub, c, r, size)
-            else:
-                lo_c, hi_c = _capsule_column(sub, c, r[:, 2], size[0], size[1])
+            lo_c, hi_c = _geom_column(t_g, pts_c[near], c, r, size)
             at = near if cand is None else cand[near]
             zlo[at], zhi[at] = lo_c, hi_c
         zlo, zhi = zlo.reshape(grid.shape[:2]), zhi.reshape(grid.shape[:2])
