@@ -236,21 +236,10 @@ _map_jit = jax.jit(map_detections, static_argnames=("height", "width", "threshol
 _DETECT_CACHE: dict[Any, Any] = {}
 
 
-def _jitted_detect(model: Any):
-    """One jitted ``detect`` per (hashable, equal) model, shared by every predictor, so
-    a second predictor of the same model -- another checkpoint -- compiles nothing."""
-    try:
-        hash(model)
-        key = model
-    except TypeError:
-        key = id(model)
-    if key not in _DETECT_CACHE:
-        _DETECT_CACHE[key] = jax.jit(lambda v, s, t: model.apply(v, s, t, method=type(model).detect))
-    return _DETECT_CACHE[key]
-
-
 def _jitted_method(model: Any, method: str):
-    """One jitted ``model.<method>`` per (hashable, equal) model, as :func:`_jitted_detect`."""
+    """One jitted ``model.<method>`` (``detect``, ``embed_target``, ...) per (hashable,
+    equal) model, shared by every predictor, so a second predictor of the same model --
+    another checkpoint -- compiles nothing."""
     try:
         hash(model)
         key = (model, method)
@@ -311,7 +300,7 @@ class GSMRPredictor:
         self.target_fill = MEAN_PIXEL if target_background == "mean" else (0, 0, 0)
         self.step: int | None = None
         self.workdir: Path | None = None
-        self._detect = _jitted_detect(model)
+        self._detect = _jitted_method(model, "detect")
         self._map = _map_jit
 
     @classmethod
