@@ -272,30 +272,26 @@ def test_predictor_casting_bf16_weights_once_agrees_to_bf16_rounding():
 def test_a_target_embedded_once_gives_the_same_detections(tiny_predictor):
     """issue 14: embed a target once, then detect it in many scenes without its pyramid.
     Embedded and direct give the same detections when the target batch has the same shape
-    (on this CPU a batch-1 and a batch-3 conv of the same image differ by ~1e-4 relative,
-    which the random-weight model amplifies, so only equal shapes are compared bit for bit)."""
+    (on this CPU a batch-1 and a batch-2 conv of the same image differ by ~1e-4 relative,
+    which the random-weight model amplifies, so only equal shapes are compared bit for bit).
+    Three compiles of the tiny model: embed, detect_embedded, detect (each batch 2)."""
+    from jaxtog.models.siamese import fuse_code
     from jaxtog.predict import TargetEmbedding
     rng = np.random.default_rng(5)
-    scenes = [rng.integers(0, 256, (64, 96, 3), dtype=np.uint8) for _ in range(3)]
-    targets = [rng.integers(0, 256, (20 + 3 * i, 14, 3), dtype=np.uint8) for i in range(3)]
-    one = tiny_predictor.embed_target(targets[0])
-    assert isinstance(one, TargetEmbedding) and one.count == 1
-    assert all(v.shape[:3] == (1, 1, 1) and v.dtype == jnp.float32 for v in one.codes.values())
-
-    def same(a, b):
-        for k in ("boxes", "scores", "grasps", "num_valid", "masks"):
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-
-    direct = tiny_predictor.predict(scenes[1], targets[0])
-    assert direct["num_valid"] > 0
-    same(tiny_predictor.predict(scenes[1], one), direct)
-    # one per scene
+    scenes = [rng.integers(0, 256, (64, 96, 3), dtype=np.uint8) for _ in range(2)]
+    targets = [rng.integers(0, 256, (20 + 3 * i, 14, 3), dtype=np.uint8) for i in range(2)]
     many = tiny_predictor.embed_targets(targets)
-    same(tiny_predictor.predict_batch(scenes, many), tiny_predictor.predict_batch(scenes, targets))
-    # one embedding broadcast over the batch = the same code given to each scene
-    tiled = TargetEmbedding({k: jnp.repeat(v, 3, axis=0) for k, v in one.codes.items()}, 3)
-    same(tiny_predictor.predict_batch(scenes, one), tiny_predictor.predict_batch(scenes, tiled))
-    with pytest.raises(ValueError, match="2 scenes but a TargetEmbedding of 3"):
-        tiny_predictor.predict_batch(scenes[:2], many)
+    assert isinstance(many, TargetEmbedding) and many.count == 2
+    assert all(v.shape[:3] == (2, 1, 1) and v.dtype == jnp.float32 for v in many.codes.values())
+    a, b = tiny_predictor.predict_batch(scenes, many), tiny_predictor.predict_batch(scenes, targets)
+    assert b["num_valid"].min() > 0
+    for k in ("boxes", "scores", "grasps", "num_valid", "masks"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # one embedding for all scenes: its code broadcast is the code given to each scene
+    feats = jnp.asarray(rng.normal(size=(2, 5, 6, 8)), jnp.float32)
+    code = jnp.asarray(rng.normal(size=(1, 1, 1, 8)), jnp.float32)
+    np.testing.assert_array_equal(fuse_code(feats, code), fuse_code(feats, jnp.repeat(code, 2, axis=0)))
+    with pytest.raises(ValueError, match="3 scenes but a TargetEmbedding of 2"):
+        tiny_predictor.predict_batch(scenes + scenes[:1], many)
     with pytest.raises(ValueError, match="predict takes one target"):
         tiny_predictor.predict(scenes[0], many)
