@@ -28,12 +28,6 @@ def fuse_code(scene: jax.Array, code: jax.Array) -> jax.Array:
     return jnp.concatenate([scene, jnp.abs(scene - t)], axis=-1)
 
 
-def fuse_inputs(scene: jax.Array, target: jax.Array) -> jax.Array:
-    """``scene [B, H, W, C]``, ``target [B, h, w, C]`` -> ``[B, H, W, 2C]``
-    = ``concat[P, |P - GAP(target)|]``."""
-    return fuse_code(scene, target_code(target))
-
-
 class SiameseFusion(nn.Module):
     """Fuses every level of ``levels``: ``{P_l}`` x ``{P_l}`` -> ``{P_l}`` of ``channels``."""
 
