@@ -29,11 +29,10 @@ def png_bytes(img: np.ndarray, kind: str = "label") -> bytes:
     numpy, the stdlib's zlib, chunks as libpng cuts them), which skips libpng's row
     copies and filter pass.
     """
-    if img.ndim == 3 and _zlib_png_ok():
-        return _png_zlib(np.ascontiguousarray(img[..., ::-1]), kind)
-    if img.ndim == 2 and _zlib_png_ok():
-        return _png_zlib(img, kind)
-    return cv2_png_bytes(img, kind)
+    three = img.ndim == 3 and img.shape[2] == 3
+    if (three or img.ndim == 2) and _zlib_png_ok():
+        return _png_zlib(np.ascontiguousarray(img[..., ::-1]) if three else img, kind)
+    return cv2_png_bytes(img, kind)       # any other layout (e.g. 4 channels) as it was
 
 
 def rgb_png_bytes(rgb: np.ndarray) -> bytes:

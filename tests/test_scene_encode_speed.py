@@ -65,3 +65,10 @@ def test_corner_blocks_join_to_the_text_of_any_subset():
         m = rng.random(len(g)) < 0.4
         assert "".join(b for b, k in zip(blocks, m) if k) == grasp_corners_text(g[m])
     assert grasp_corners_blocks(np.zeros((0, 5))) == []
+
+
+def test_png_bytes_of_a_four_channel_image_are_opencvs():
+    # only 3-channel images are reordered for the direct path; others go to OpenCV untouched
+    from sim.scene_encoding import cv2_png_bytes, png_bytes
+    img = np.random.default_rng(0).integers(0, 256, (90, 120, 4), dtype=np.uint8)
+    assert png_bytes(img, "rgb") == cv2_png_bytes(img, "rgb")
