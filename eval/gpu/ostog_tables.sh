@@ -8,8 +8,10 @@
 #   GRASP_WD=/tmp/runs/ostog_grasp_detector_default
 #   MATCHER_WD=/tmp/runs/matcher_resnet50 (eval/gpu/oneshot.sh's) if it exists, else
 #   /tmp/runs/ostog_matcher, trained here on DATA for MATCHER_SECONDS (default 90).
-# A missing detector workdir is trained here for 100 s with its `default` config (a missing
-# dataset is rendered: 1000 scenes), which may not fit the 10 minutes: run ostog_models.sh first.
+# A missing detector workdir is trained here for DET_SECONDS (default 100) with its `default`
+# config (a missing dataset is rendered: 1000 scenes), which may not fit the 10 minutes: run
+# ostog_models.sh first, or lower DET_SECONDS, MATCHER_SECONDS, IMAGES and PRESENTATIONS when a
+# fresh machine must do it all in one call.
 # IMAGES (default 60) test images (validation_0) for Table V; PRESENTATIONS (default 400)
 # (image, object, task) presentations for Table VI. SEG_THRESHOLD: the segment confidence cut
 # (default 0.5 for these briefly trained models; the library default is OS-TOG's 0.9).
@@ -41,8 +43,8 @@ for pair in "segmenter:$SEG_WD" "grasp_detector:$GRASP_WD"; do
   FAMILY=${pair%%:*}; WD=${pair#*:}
   if [ ! -f "$WD/config.json" ]; then
     python -m train.$FAMILY --config default --data "$DATA" --workdir "$WD" --steps 4000 \
-        --set train.max_train_seconds=100 --no-progress 2>&1 | quiet | tail -4
-    stamp "$FAMILY trained here (100 s; not found at $WD)"
+        --set train.max_train_seconds=${DET_SECONDS:-100} --no-progress 2>&1 | quiet | tail -4
+    stamp "$FAMILY trained here (${DET_SECONDS:-100} s; not found at $WD)"
   fi
 done
 if [ ! -f "$MATCHER_WD/config.json" ]; then
