@@ -10,7 +10,7 @@ import pytest
 
 from jaxtog.data.augment import (AugmentConfig, augment_scene, color_jitter, move_matrix,
                                  move_sample)
-from jaxtog.data.pipeline import (MODEL_KEYS, SKIP_NO_GRASPS, ExampleConfig, GSMRBatches,
+from jaxtog.data.pipeline import (MODEL_KEYS, SKIP_NO_GRASPS, ExampleConfig, GSMRBatches, unpack_mask_bits,
                                   Prefetcher, fit_to_size, model_inputs)
 from jaxtog.data.schema import Sample, masks_to_boxes, pad_grasps
 from jaxtog.data.targets import MEAN_PIXEL, TargetIndex, cut_target, make_target
@@ -217,7 +217,7 @@ def test_ground_truth_is_every_instance_of_the_target_category():
     got = out["gt_grasps"][0, 0][:, 4]
     assert len(np.unique(got)) == 10 and np.isin(got, s.grasps[0, :, 4]).all()
     assert not np.array_equal(out["gt_grasps"][0, 0], out["gt_grasps"][1, 0])  # random subsets
-    assert out["gt_masks"][0, 0].sum() == 100
+    assert unpack_mask_bits(out["gt_mask_bits"][0, 0], out["scene"].shape[2]).sum() == 100
 
 
 def test_images_without_grasps_are_skipped_and_counted():
@@ -240,7 +240,7 @@ def test_batch_shapes_follow_the_contract(batches):
     out, _ = batches.batch(0)
     H, W = CFG.image_size
     want = {"scene": ((4, H, W, 3), np.uint8), "target": ((4, 32, 32, 3), np.uint8),
-            "gt_boxes": ((4, 5, 4), np.float32), "gt_masks": ((4, 5, H, W), np.bool_),
+            "gt_boxes": ((4, 5, 4), np.float32), "gt_mask_bits": ((4, 5, H, W // 8), np.uint8),
             "gt_valid": ((4, 5), np.bool_), "gt_grasps": ((4, 5, 10, 5), np.float32),
             "gt_grasp_valid": ((4, 5, 10), np.bool_)}
     ins = model_inputs(out)
@@ -252,7 +252,8 @@ def test_batch_shapes_follow_the_contract(batches):
     for b in range(4):
         for i in np.flatnonzero(out["gt_valid"][b]):
             g = out["gt_grasps"][b, i][out["gt_grasp_valid"][b, i]]
-            assert out["gt_masks"][b, i][g[:, 1].astype(int), g[:, 0].astype(int)].all()
+            mask = unpack_mask_bits(out["gt_mask_bits"][b, i], W)
+            assert mask[g[:, 1].astype(int), g[:, 0].astype(int)].all()
 
 
 def test_batches_are_a_function_of_seed_and_step(batches):

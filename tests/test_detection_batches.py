@@ -16,6 +16,7 @@ from jaxtog.data.detection_batches import (GRASP_KEYS, SEGMENTER_KEYS, Detection
                                            SegmenterBatches, detect_format, model_inputs, open_dataset)
 from jaxtog.data.io import DatasetError
 from jaxtog.data.ocid import write_class_names, write_ocid_image
+from jaxtog.data.pipeline import unpack_mask_bits
 from jaxtog.data.schema import Sample
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -71,12 +72,14 @@ def test_segmenter_batches_hold_every_instance_and_repeat():
     src = SegmenterBatches(ds, 2, cfg, seed=1)
     out, skips = src.batch(0)
     assert set(out) == set(SEGMENTER_KEYS) | {"scale", "sample_index"} and not skips
-    assert out["image"].shape == (2, 96, 96, 3) and out["gt_masks"].shape == (2, 4, 96, 96)
+    assert out["image"].shape == (2, 96, 96, 3) and out["gt_mask_bits"].shape == (2, 4, 96, 12)
+    masks = unpack_mask_bits(out["gt_mask_bits"], 96)
     for j in range(2):
         s = ds[int(out["sample_index"][j])]
         assert out["gt_valid"][j].sum() == s.num_instances == 3                       # every instance
         np.testing.assert_allclose(out["gt_boxes"][j, :3], s.boxes * out["scale"][j], rtol=1e-5)
-        assert not out["gt_masks"][j, 3:].any() and not out["gt_boxes"][j, 3:].any()
+        assert not masks[j, 3:].any() and not out["gt_boxes"][j, 3:].any()
+        assert masks[j, :3].reshape(3, -1).any(1).all()                               # each mask kept
     again, _ = src.batch(0)
     assert all(np.array_equal(out[k], again[k]) for k in out)                         # batch k = f(seed, k)
     assert set(model_inputs(SEGMENTER_KEYS)(out)) == set(SEGMENTER_KEYS)

@@ -11,7 +11,8 @@ from jaxtog.models import losses as L
 from jaxtog.models.anchors import level_anchors, pyramid_anchors
 from jaxtog.models.nms import nms
 from jaxtog.models.roi_align import fpn_levels, multilevel_roi_align, roi_align
-from jaxtog.models.sampling import (label_anchors, mask_targets, sample_labels, sample_rois)
+from jaxtog.data.pipeline import unpack_mask_bits
+from jaxtog.models.sampling import (batch_gt_masks, label_anchors, mask_targets, sample_labels, sample_rois)
 
 
 # ----------------------------------------------------------------------------- RoIAlign
@@ -115,6 +116,20 @@ def test_mask_targets_are_thresholded_roi_align_of_gt_masks():
     np.testing.assert_array_equal(t[0], [[1, 1, 0, 0]] * 4)
     # Instance 0 seen through the whole image: rows 4..11, columns 4..7 -> bins (1..2, 1).
     np.testing.assert_array_equal(t[1], [[0, 0, 0, 0], [0, 1, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0]])
+
+
+def test_packed_gt_masks_unpack_on_the_device_to_the_same_masks():
+    # 13 columns (not a multiple of 8): the last byte is padded, and `count` trims it.
+    m = np.random.default_rng(0).random((2, 3, 5, 13)) > 0.5
+    bits = np.packbits(m, axis=-1)
+    assert bits.shape == (2, 3, 5, 2)
+    got = jax.jit(lambda b: batch_gt_masks({"gt_mask_bits": b}, 13))(bits)
+    assert got.dtype == jnp.bool_
+    np.testing.assert_array_equal(np.asarray(got), m)
+    np.testing.assert_array_equal(np.asarray(batch_gt_masks({"gt_masks": m}, 13)), m)
+    np.testing.assert_array_equal(unpack_mask_bits(bits, 13), m)
+    with pytest.raises(ValueError, match=r"uint8 \[B, I, H, 2\] for images 13 wide"):
+        batch_gt_masks({"gt_mask_bits": bits[..., :1]}, 13)
 
 
 # ----------------------------------------------------------------------------- anchors

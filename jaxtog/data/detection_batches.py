@@ -14,7 +14,8 @@ labels with pixels; then the image is resized (aspect kept) and padded bottom/ri
 ``image_size`` (:func:`jaxtog.data.pipeline.fit_to_size`).
 
 * :class:`SegmenterBatches` -- every instance is an "object": ``image [B, H, W, 3]
-  uint8``, ``gt_boxes [B, I, 4] float32``, ``gt_masks [B, I, H, W] bool``, ``gt_valid
+  uint8``, ``gt_boxes [B, I, 4] float32``, ``gt_mask_bits [B, I, H, ceil(W / 8)] uint8`` (the
+  masks packed along W, as GSMR-CNN's batches hold them), ``gt_valid
   [B, I] bool`` (I = ``max_instances``; more instances: a random subset, counted).
 * :class:`GraspBatches` -- every valid grasp of the image, whatever instance it belongs
   to: ``image``, ``gt_grasps [B, G, 5] float32`` (x, y, w, h, theta batch pixels),
@@ -40,11 +41,11 @@ import numpy as np
 
 from jaxtog.data.augment import AugmentConfig, augment_scene
 from jaxtog.data.io import DatasetError
-from jaxtog.data.pipeline import RandomAccessBatches, data_config_from_dict, fit_to_size, sample_name
+from jaxtog.data.pipeline import RandomAccessBatches, data_config_from_dict, fit_to_size, packed_width, sample_name
 from jaxtog.data.schema import Sample
 from jaxtog.splits import check_root, resolve_split_file
 
-SEGMENTER_KEYS = ("image", "gt_boxes", "gt_masks", "gt_valid")
+SEGMENTER_KEYS = ("image", "gt_boxes", "gt_mask_bits", "gt_valid")
 GRASP_KEYS = ("image", "gt_grasps", "gt_valid")
 SKIP_NO_INSTANCES = "sample has no instances"
 SKIP_NO_GRASPS = "sample has no valid grasp"
@@ -104,7 +105,7 @@ class SegmenterBatches(_DetectionBatches):
     def example_spec(self):
         (h, w), i = self.cfg.image_size, self.cfg.max_instances
         return {"image": ((h, w, 3), np.dtype(np.uint8)), "gt_boxes": ((i, 4), np.dtype(np.float32)),
-                "gt_masks": ((i, h, w), np.dtype(bool)), "gt_valid": ((i,), np.dtype(bool)), **_bookkeeping()}
+                "gt_mask_bits": ((i, h, packed_width(w)), np.dtype(np.uint8)), "gt_valid": ((i,), np.dtype(bool)), **_bookkeeping()}
 
     def prepare(self, index, rng, skips):
         sample = self.read(index, skips, need_masks=True)
@@ -127,11 +128,11 @@ class SegmenterBatches(_DetectionBatches):
 
     def write_labels(self, sample, out, j):
         n = sample.num_instances
-        for key in ("gt_boxes", "gt_masks", "gt_valid"):
+        for key in ("gt_boxes", "gt_mask_bits", "gt_valid"):
             out[key][j] = 0
         out["image"][j] = sample.image
         out["gt_boxes"][j, :n] = sample.boxes
-        out["gt_masks"][j, :n] = sample.masks
+        out["gt_mask_bits"][j, :n] = np.packbits(sample.masks, axis=-1)
         out["gt_valid"][j, :n] = True
 
 

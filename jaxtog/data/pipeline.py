@@ -19,8 +19,9 @@ workers. :class:`Prefetcher` computes batches ahead in worker processes (shared-
 slots) or threads.
 
 Batch dict (what :class:`jaxtog.models.gsmr.GSMRCNN` trains on): ``scene [B, H, W, 3] uint8``,
-``target [B, T, T, 3] uint8``, ``gt_boxes [B, I, 4] float32``, ``gt_masks [B, I, H, W]
-bool``, ``gt_valid [B, I] bool``, ``gt_grasps [B, I, G, 5] float32``, ``gt_grasp_valid
+``target [B, T, T, 3] uint8``, ``gt_boxes [B, I, 4] float32``, ``gt_mask_bits [B, I, H,
+ceil(W / 8)] uint8`` (the instance masks, ``np.packbits`` along W: 8x fewer bytes to copy
+and send to the device, unpacked there; :func:`unpack_mask_bits` on the host), ``gt_valid [B, I] bool``, ``gt_grasps [B, I, G, 5] float32``, ``gt_grasp_valid
 [B, I, G] bool``, plus bookkeeping the model ignores: ``scale [B] float32`` (input pixels
 x scale = batch pixels), ``sample_index [B] int32``, ``target_category [B] int32``.
 """
@@ -44,7 +45,7 @@ from jaxtog.data.io import DatasetError
 from jaxtog.data.schema import Sample, SkipCounter, pad_grasps
 from jaxtog.data.targets import TargetIndex, make_target
 
-MODEL_KEYS = ("scene", "target", "gt_boxes", "gt_masks", "gt_valid", "gt_grasps", "gt_grasp_valid")
+MODEL_KEYS = ("scene", "target", "gt_boxes", "gt_mask_bits", "gt_valid", "gt_grasps", "gt_grasp_valid")
 TARGET_MODES = ("same", "instance", "category")
 SKIP_NO_GRASPS = "target lacks grasps (no instance with a grasp)"
 SKIP_NO_MASKS = "sample has no instance masks"
@@ -179,6 +180,16 @@ def subset_instances(sample: Sample, keep: np.ndarray, max_grasps: int,
     )
 
 
+def packed_width(width: int) -> int:
+    """Bytes per mask row once packed (``np.packbits`` along W): ``ceil(width / 8)``."""
+    return -(-int(width) // 8)
+
+
+def unpack_mask_bits(bits: np.ndarray, width: int) -> np.ndarray:
+    """``[..., H, ceil(W / 8)] uint8`` packed masks (``gt_mask_bits``) -> ``[..., H, W] bool``."""
+    return np.unpackbits(bits, axis=-1, count=int(width)).astype(bool)
+
+
 def example_spec(cfg: ExampleConfig) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """Shape and dtype of every field of one example (batch adds a leading B)."""
     H, W = cfg.image_size
@@ -187,7 +198,7 @@ def example_spec(cfg: ExampleConfig) -> dict[str, tuple[tuple[int, ...], np.dtyp
         "scene": ((H, W, 3), np.dtype(np.uint8)),
         "target": ((T, T, 3), np.dtype(np.uint8)),
         "gt_boxes": ((I, 4), np.dtype(np.float32)),
-        "gt_masks": ((I, H, W), np.dtype(bool)),
+        "gt_mask_bits": ((I, H, packed_width(W)), np.dtype(np.uint8)),
         "gt_valid": ((I,), np.dtype(bool)),
         "gt_grasps": ((I, G, 5), np.dtype(np.float32)),
         "gt_grasp_valid": ((I, G), np.dtype(bool)),
@@ -203,10 +214,10 @@ def write_example(sample: Sample, scale: float, target: np.ndarray, index: int,
     n = min(sample.num_instances, out["gt_valid"].shape[1])
     out["scene"][j] = sample.image
     out["target"][j] = target
-    for key in ("gt_boxes", "gt_masks", "gt_valid", "gt_grasps", "gt_grasp_valid"):
+    for key in ("gt_boxes", "gt_mask_bits", "gt_valid", "gt_grasps", "gt_grasp_valid"):
         out[key][j] = 0
     out["gt_boxes"][j, :n] = sample.boxes[:n]
-    out["gt_masks"][j, :n] = sample.masks[:n]
+    out["gt_mask_bits"][j, :n] = np.packbits(sample.masks[:n], axis=-1)
     out["gt_valid"][j, :n] = True
     out["gt_grasps"][j, :n] = sample.grasps[:n]
     out["gt_grasp_valid"][j, :n] = sample.grasp_valid[:n]
@@ -604,5 +615,6 @@ class Prefetcher:
 
 
 __all__ = ["ExampleConfig", "GSMRBatches", "RandomAccessBatches", "MODEL_KEYS", "Prefetcher", "example_spec",
+           "packed_width", "unpack_mask_bits",
            "data_config_from_dict", "fit_to_size", "model_inputs", "merge_skips", "pick_target_instance",
            "subset_instances", "target_category_instances"]

@@ -45,7 +45,7 @@ from jaxtog.models.nms import NMS_IMPLS, batched_nms, select_detections
 from jaxtog.models.resnet import BACKBONES, NORM_IMPLS, build_resnet
 from jaxtog.models.roi_align import ROI_ALIGN_IMPLS, FlatPyramid, flatten_levels, pyramid_roi_align
 from jaxtog.models.rpn import PROPOSAL_TOPK, RPNHead, propose, rpn_losses_and_rois
-from jaxtog.models.sampling import RoiSample, box_targets, mask_targets, max_positives
+from jaxtog.models.sampling import RoiSample, batch_gt_masks, box_targets, mask_targets, max_positives
 
 HEAD_LEVELS = LEVELS[:4]          # P2..P5 feed the RoI heads
 STRIDES = (4, 8, 16, 32, 64)
@@ -449,7 +449,9 @@ class TwoStageDetector(nn.Module):
 class MaskDetector(TwoStageDetector):
     """Mask R-CNN: the core plus a mask head (``config``: a :class:`MaskDetectorConfig`).
 
-    Extra batch key ``gt_masks [B, I, H, W] bool``; extra loss ``mask`` (per-pixel BCE of
+    Extra batch key ``gt_masks [B, I, H, W] bool`` or, as the data pipeline sends them,
+    ``gt_mask_bits [B, I, H, ceil(W / 8)] uint8`` (packed along W; unpacked here, on the
+    device, by :func:`~jaxtog.models.sampling.batch_gt_masks`); extra loss ``mask`` (per-pixel BCE of
     the foreground channel on the first ``num_mask_rois`` slots, which hold the
     positives); extra output ``masks [B, D, M, M]`` float32 probabilities in box frame.
     """
@@ -468,7 +470,7 @@ class MaskDetector(TwoStageDetector):
         prois, pmatched, ppos = rb.rois[:, :p], rb.roi.matched[:, :p], rb.positive[:, :p]
         mask_logits = self.mask_head(self.pool(rb.pyr, prois, c.mask_pool))[..., 1]      # [B, P, M, M]
         mtgt = jax.vmap(lambda m, i, r: mask_targets(m, i, r, c.mask_size, c.sampling_ratio))(
-            jnp.asarray(batch["gt_masks"]), pmatched, prois)
+            batch_gt_masks(batch, batch[self.input_keys[0]].shape[2]), pmatched, prois)
         return {**super().roi_losses(batch, rb), "mask": L.mask_loss(mask_logits, mtgt, ppos)}
 
     def init_heads(self, num):

@@ -110,7 +110,7 @@ class GSMRCNN(MaskDetector):
     """GSMR-CNN. ``__call__(batch, train)`` -> ``(losses, aux)``; ``detect(scene, target)``.
 
     Batch keys (the batch dict of :mod:`jaxtog.data.pipeline`'s docstring): ``scene``,
-    ``target``, ``gt_boxes``, ``gt_masks``, ``gt_valid``, ``gt_grasps [B, I, G, 5]``,
+    ``target``, ``gt_boxes``, ``gt_mask_bits`` (or ``gt_masks``), ``gt_valid``, ``gt_grasps [B, I, G, 5]``,
     ``gt_grasp_valid [B, I, G]``. Losses rpn_class, rpn_box, class, box, mask, grasp and
     ``total``.
     """

@@ -6,7 +6,8 @@ head (K = 2, class-specific deltas read at class 1) and mask head (trained on th
 positive slots only) -- with torchvision ``maskrcnn_resnet50_fpn``'s numbers as defaults.
 
 Batch keys: ``image [B, H, W, 3] uint8``, ``gt_boxes [B, I, 4]``, ``gt_masks [B, I, H, W]
-bool``, ``gt_valid [B, I] bool`` (every object instance of the scene).
+bool`` (or ``gt_mask_bits``, packed along W, as the data pipeline sends them), ``gt_valid [B, I]
+bool`` (every object instance of the scene).
 
 ``detect(image)`` -> ``boxes [B, D, 4]`` (x1, y1, x2, y2 model pixels), ``scores [B, D]``,
 ``masks [B, D, 28, 28]`` float32 probabilities in box frame (paste with

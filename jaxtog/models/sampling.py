@@ -11,7 +11,7 @@ replacement).
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -133,6 +133,19 @@ def box_targets(gt_boxes: jax.Array, matched: jax.Array, rois: jax.Array,
                 weights=(10.0, 10.0, 5.0, 5.0)) -> jax.Array:
     """``[S, 4]`` regression targets of each RoI towards its matched GT box."""
     return encode_boxes(gt_boxes[matched], rois, weights)
+
+
+def batch_gt_masks(batch: Mapping[str, Any], width: int) -> jax.Array:
+    """The batch's instance masks ``[B, I, H, width] bool``: ``gt_masks`` as given, or
+    ``gt_mask_bits [B, I, H, ceil(width / 8)] uint8`` (``np.packbits`` along W, big-endian:
+    what the data pipeline sends, 8x fewer bytes over the host link) unpacked on the device."""
+    if "gt_mask_bits" in batch:
+        bits = jnp.asarray(batch["gt_mask_bits"])
+        if bits.dtype != jnp.uint8 or bits.shape[-1] != -(-width // 8):
+            raise ValueError(f"gt_mask_bits must be uint8 [B, I, H, {-(-width // 8)}] for images {width} wide, "
+                             f"got {bits.dtype} {tuple(bits.shape)}")
+        return jnp.unpackbits(bits, axis=-1, count=width).astype(bool)
+    return jnp.asarray(batch["gt_masks"])
 
 
 @jax.named_scope("mask_targets")   # names its ops in profiles (eval.profile_summary)
