@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Host input A/B in one short GPU call: the segmenter's `default` config trained for
+# MAX_SECONDS (compile included) from the tree in . and then from the tree in OLD (another
+# commit's `git archive`), on the same rendered scenes; prints each run's training
+# images/s and data_wait_fraction (share of wall time the loop waited for a batch).
+#   OLD=../.snap_old bash eval/gpu/input_ab.sh [SCENES] [MAX_SECONDS]
+# On 2026-12-24 the segmenter waited for input 48 % of the time at 168 images/s (H100);
+# this checks packing the masks (gt_mask_bits) against the tree before it.
+set -uo pipefail
+SCENES=${1:-300}; MAXS=${2:-60}; OLD=${OLD:-}
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+DATA=/tmp/ab_syn$SCENES; t0=$(date +%s)
+[ -f "$DATA/COMPLETE" ] || python -m sim.make_dataset --out "$DATA" --scenes "$SCENES" --seed 0 --workers 16 \
+    --no-progress 2>&1 | tail -1
+df -h /dev/shm | tail -1
+for TREE in "$PWD" ${OLD:+"$OLD"}; do
+  WD=/tmp/runs/ab_$(basename "$TREE"); rm -rf "$WD"
+  (cd "$TREE" && PYTHONPATH=/tmp/site:$TREE python -m train.segmenter --config default --data "$DATA" --workdir "$WD" \
+      --set train.max_train_seconds=$MAXS --set train.log_every=20 --no-progress 2>&1 | grep -E "finished|stopped" | tail -1)
+  python3 - "$WD/metrics.jsonl" "$TREE" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])][1:]    # the first window holds the compile
+if rows:
+    ips = sum(r["images_per_s"] for r in rows) / len(rows)
+    dw = sum(r["data_wait_fraction"] for r in rows) / len(rows)
+    print(f"{sys.argv[2]}: {len(rows)} windows after the first: {ips:.1f} images/s, data wait {100 * dw:.1f} %")
+PY
+  echo "[$(( $(date +%s) - t0 )) s]"
+done
