@@ -3,11 +3,11 @@
 # MAX_SECONDS (compile included) from the tree in . and then from the tree in OLD (another
 # commit's `git archive`), on the same rendered scenes; prints each run's training
 # images/s and data_wait_fraction (share of wall time the loop waited for a batch).
-#   OLD=../.snap_old bash eval/gpu/input_ab.sh [SCENES] [MAX_SECONDS]
+#   OLD=../.snap_old bash eval/gpu/input_ab.sh [SCENES] [MAX_SECONDS]   (CONFIG=tiny: a CPU dry run)
 # On 2026-12-24 the segmenter waited for input 48 % of the time at 168 images/s (H100);
 # this checks packing the masks (gt_mask_bits) against the tree before it.
 set -uo pipefail
-SCENES=${1:-300}; MAXS=${2:-60}; OLD=${OLD:-}
+SCENES=${1:-300}; MAXS=${2:-60}; OLD=${OLD:-}; CONFIG=${CONFIG:-default}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 DATA=/tmp/ab_syn$SCENES; t0=$(date +%s)
@@ -16,7 +16,7 @@ DATA=/tmp/ab_syn$SCENES; t0=$(date +%s)
 df -h /dev/shm | tail -1
 for TREE in "$PWD" ${OLD:+"$OLD"}; do
   WD=/tmp/runs/ab_$(basename "$TREE"); rm -rf "$WD"
-  (cd "$TREE" && PYTHONPATH=/tmp/site:$TREE python -m train.segmenter --config default --data "$DATA" --workdir "$WD" \
+  (cd "$TREE" && PYTHONPATH=/tmp/site:$TREE python -m train.segmenter --config "$CONFIG" --data "$DATA" --workdir "$WD" \
       --set train.max_train_seconds=$MAXS --set train.log_every=20 --no-progress 2>&1 | grep -E "finished|stopped" | tail -1)
   python3 - "$WD/metrics.jsonl" "$TREE" <<'PY'
 import json, sys
