@@ -50,9 +50,11 @@ from eval.bench_components import _flops, spread
 from eval.bench_report import add_comparisons, format_table, merge_results
 from jaxtog.cli import USER_ERRORS, report_user_error
 from jaxtog.configs import ConfigError
+from jaxtog.models.detector import EXACT_SPEED_SWITCHES
 
-EXACT = {"gn_fused": ("model.norm_impl=fused",), "roi_f32": ("model.roi_align_impl=gather_f32",),
-         "nms_packed": ("model.nms_impl=packed",), "topk_level": ("model.proposal_topk=per_level",)}
+EXACT = {name: (f"model.{key}={EXACT_SPEED_SWITCHES[key]}",)    # one lever each, its fast form
+         for name, key in (("gn_fused", "norm_impl"), ("roi_f32", "roi_align_impl"), ("nms_packed", "nms_impl"),
+                           ("topk_level", "proposal_topk"))}
 VARIANTS: dict[str, tuple[str, ...]] = {
     "base": (),
     **EXACT,

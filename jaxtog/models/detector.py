@@ -154,6 +154,16 @@ class DetectorConfig:
         return max_positives(self.roi_batch_per_image, self.roi_positive_fraction)
 
 
+# The fast form of every speed switch above that keeps the function (GroupNorm in one
+# fused pass, RoIAlign's backward accumulated in float32, NMS on packed bit masks, the
+# proposal top-k per level): GSMR-CNN `paper` trained 343 -> 421 images/s and `quick`
+# 456 -> 619 with all four (H200, 2026-12-24, eval.bench_gsmr variant "all"), the loss
+# over 5 steps within 7e-4 of the reference. The GPU training configs turn them on;
+# `paper` / `quick` keep the reference as the benchmark's base, `tiny` for the CPU tests.
+EXACT_SPEED_SWITCHES: Mapping[str, str] = {"norm_impl": "fused", "roi_align_impl": "gather_f32",
+                                           "nms_impl": "packed", "proposal_topk": "per_level"}
+
+
 @dataclasses.dataclass(frozen=True)
 class MaskDetectorConfig(DetectorConfig):
     """A detector with Mask R-CNN's mask head (trained on the positive RoI slots).

@@ -13,12 +13,18 @@ score >= 0.5) with GroupNorm (from scratch). OS-TOG trained on Cornell with 400 
 crops, +-25 px shifts and flips for 5 epochs from ImageNet weights; here whole images are
 fitted to 480 x 640 with flips and colour jitter, and the optimiser is the from-scratch
 SGD recipe of GSMR-CNN's paper config. Not tuned for this model: a starting point.
+
+The four speed switches that keep the function are on (:data:`jaxtog.models.detector.
+EXACT_SPEED_SWITCHES`; 1.23x for GSMR-CNN's ResNet-50 step on an H200); ``tiny`` keeps the
+reference implementations.
 """
+from jaxtog.models.detector import EXACT_SPEED_SWITCHES
 
 
 def get_config() -> dict:
     return {
-        "model": {"backbone": "resnet50", "norm": "group", "image_size": (480, 640), "dtype": "bfloat16"},
+        "model": {"backbone": "resnet50", "norm": "group", "image_size": (480, 640), "dtype": "bfloat16",
+                  **EXACT_SPEED_SWITCHES},
         "data": {                        # jaxtog.data.detection_batches.DetectionExampleConfig
             "max_grasps": 100,
             "augment": {"flip_lr": 0.5, "flip_ud": 0.5, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2,

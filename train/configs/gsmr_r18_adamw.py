@@ -18,6 +18,7 @@ eval.bench_gsmr --variants quick:base,quick:all``), its loss over 5 steps within
 reference path. ``paper`` and ``quick`` keep the reference implementations, as the
 benchmark's ``base``.
 """
+from jaxtog.models.detector import EXACT_SPEED_SWITCHES
 from train.configs import gsmr_quick
 
 
@@ -25,5 +26,5 @@ def get_config() -> dict:
     c = gsmr_quick.get_config()
     c["train"].update(steps=5500, checkpoint_every=500)
     c["optim"].update(name="adamw", lr=2e-4, weight_decay=0.05)
-    c["model"].update(norm_impl="fused", roi_align_impl="gather_f32", nms_impl="packed", proposal_topk="per_level")
+    c["model"].update(EXACT_SPEED_SWITCHES)
     return c

@@ -14,12 +14,18 @@ here trains from scratch. OS-TOG fine-tuned torchvision's COCO-pretrained model 
 1e-4; without pretrained weights this uses the from-scratch recipe GSMR-CNN's paper
 config uses here (SGD 0.02, momentum 0.9, weight decay 1e-4, clip 5, 500 warm-up steps,
 x0.1 for the last fifth). Not tuned for this model: a starting point.
+
+The four speed switches that keep the function are on (:data:`jaxtog.models.detector.
+EXACT_SPEED_SWITCHES`; 1.23x for GSMR-CNN's ResNet-50 step on an H200); ``tiny`` keeps the
+reference implementations.
 """
+from jaxtog.models.detector import EXACT_SPEED_SWITCHES
 
 
 def get_config() -> dict:
     return {
-        "model": {"backbone": "resnet50", "norm": "group", "image_size": (480, 640), "dtype": "bfloat16"},
+        "model": {"backbone": "resnet50", "norm": "group", "image_size": (480, 640), "dtype": "bfloat16",
+                  **EXACT_SPEED_SWITCHES},
         "data": {                        # jaxtog.data.detection_batches.DetectionExampleConfig
             "max_instances": 20,
             "augment": {"flip_lr": 0.5, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2, "hue": 0.02},
