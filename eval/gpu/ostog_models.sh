@@ -4,12 +4,16 @@
 # budget each (train.max_train_seconds, compile included), evaluate both on the
 # dataset's validation split and print OS-TOG's Table III layout.
 #   bash eval/gpu/ostog_models.sh [SCENES] [MAX_SECONDS] [CONFIG] [STEPS] [EVAL_IMAGES]
-# Defaults: 1000 scenes (2000 images, 80/20 by scene), 130 s of training each, the
+# Defaults: 1000 scenes (2000 images, 80/20 by scene), MAX_SECONDS "190,110" (segmenter,
+# grasp detector; one number: both), the
 # `default` configs (ResNet-50-FPN, 480x640, bf16, batch 16), a 4000-step schedule (the
 # time budget stops it first; the schedule's decay then never happens: say so when
 # reporting), 200 evaluation images. Logs and summary JSONs go to $OUT (or ./gpu_out).
 set -uo pipefail
-SCENES=${1:-1000}; MAXS=${2:-130}; CONFIG=${3:-default}; STEPS=${4:-4000}; NEVAL=${5:-200}
+SCENES=${1:-1000}; MAXS=${2:-190,110}; CONFIG=${3:-default}; STEPS=${4:-4000}; NEVAL=${5:-200}
+# On 2026-12-24 (H100) 130 s each gave the segmenter 244 steps and a 17 % recall, the
+# grasp detector 1,217 steps and GA 70 %: the segmenter, OS-TOG's first stage, gets more.
+SEG_S=${MAXS%%,*}; GRASP_S=${MAXS##*,}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
@@ -23,8 +27,9 @@ python -m sim.make_dataset --out "$DATA" --scenes "$SCENES" --seed 0 --workers 1
 stamp "dataset: $SCENES scenes"
 for FAMILY in segmenter grasp_detector; do
   WD=/tmp/runs/ostog_${FAMILY}_$CONFIG
+  S=$SEG_S; [ "$FAMILY" = grasp_detector ] && S=$GRASP_S
   python -m train.$FAMILY --config "$CONFIG" --data "$DATA" --workdir "$WD" --steps "$STEPS" \
-      --set train.max_train_seconds=$MAXS --no-progress 2>&1 | quiet | tail -4
+      --set train.max_train_seconds=$S --no-progress 2>&1 | quiet | tail -4
   cp "$WD/metrics.jsonl" "$OUT/metrics_$FAMILY.jsonl" 2>/dev/null
   python - "$WD/metrics.jsonl" <<'EOF'
 import json, sys
@@ -34,12 +39,12 @@ if rows:
     print(f"  trained {l['step']} steps: loss {f['loss']:.3f} (step {f['step']}) -> {l['loss']:.3f}; "
           f"{l['images_per_s']:.0f} images/s at the end")
 EOF
-  stamp "$FAMILY trained"
+  stamp "$FAMILY trained ($S s budget)"
   python -m eval.$FAMILY --workdir "$WD" --max-images "$NEVAL" --out "$OUT" 2>&1 | quiet | tail -6
   stamp "$FAMILY evaluated"
 done
 echo
-echo "OS-TOG Table III (sub-models), synthetic validation split ($NEVAL images), $CONFIG configs, ${MAXS} s of training each"
+echo "OS-TOG Table III (sub-models), synthetic validation split ($NEVAL images), $CONFIG configs, training budget (s) segmenter $SEG_S, grasp detector $GRASP_S"
 python - "$OUT" <<'EOF'
 import json, sys
 from pathlib import Path
