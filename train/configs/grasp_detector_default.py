@@ -11,8 +11,11 @@ The model is :class:`jaxtog.models.grasp_rcnn.GraspRCNNConfig`'s defaults (torch
 ``fasterrcnn_resnet50_fpn`` numbers, OS-TOG's classes and anchor ratios, candidates at
 score >= 0.5) with GroupNorm (from scratch). OS-TOG trained on Cornell with 400 x 400
 crops, +-25 px shifts and flips for 5 epochs from ImageNet weights; here whole images are
-fitted to 480 x 640 with flips and colour jitter, and the optimiser is the from-scratch
-SGD recipe of GSMR-CNN's paper config. Not tuned for this model: a starting point.
+fitted to 480 x 640 with flips and colour jitter, and the optimiser is the one GSMR-CNN's
+recipe A/B chose on the same detector core from scratch (AdamW 2e-4, weight decay 0.05,
+clip 5, 200 warm-up steps; see ``segmenter_default``). Not A/B-tested on this model: a
+starting point. (Until 2026-12-24 it was SGD 0.02 with 500 warm-up steps: GA 70.0 % after
+1,217 steps, H100.)
 
 The four speed switches that keep the function are on (:data:`jaxtog.models.detector.
 EXACT_SPEED_SWITCHES`; 1.23x for GSMR-CNN's ResNet-50 step on an H200); ``tiny`` keeps the
@@ -42,7 +45,7 @@ def get_config() -> dict:
             "decode_cache": True,
         },
         "optim": {
-            "name": "sgd", "lr": 0.02, "momentum": 0.9, "weight_decay": 1e-4, "clip_norm": 5.0, "warmup_steps": 500,
+            "name": "adamw", "lr": 2e-4, "weight_decay": 0.05, "clip_norm": 5.0, "warmup_steps": 200,
             "decay_at": 0.8, "decay_factor": 0.1,
         },
     }

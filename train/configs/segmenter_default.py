@@ -11,9 +11,12 @@ The model is :class:`jaxtog.models.mask_rcnn.MaskRCNNConfig`'s defaults (torchvi
 ``maskrcnn_resnet50_fpn`` numbers: 256 RPN anchors and 256 RoIs per image, 25 %
 positives, 1000 proposals, 100 detections, score 0.5) with GroupNorm, as every model
 here trains from scratch. OS-TOG fine-tuned torchvision's COCO-pretrained model with Adam
-1e-4; without pretrained weights this uses the from-scratch recipe GSMR-CNN's paper
-config uses here (SGD 0.02, momentum 0.9, weight decay 1e-4, clip 5, 500 warm-up steps,
-x0.1 for the last fifth). Not tuned for this model: a starting point.
+1e-4; without pretrained weights this uses the optimiser GSMR-CNN's recipe A/B chose on the
+same detector core from scratch (``gsmr_r18_adamw``: AdamW 2e-4, weight decay 0.05, clip 5,
+200 warm-up steps, x0.1 for the last fifth; it beat the paper's SGD 0.02 at equal steps on
+GSMR-CNN's selection set, box AP 7.8 vs 3.7). Not A/B-tested on this model: a starting
+point. (Until 2026-12-24 it was the SGD recipe with 500 warm-up steps, which a 130 s run,
+244 steps, never left: H100, mask IoU 64.8 % at 17 % recall.)
 
 The four speed switches that keep the function are on (:data:`jaxtog.models.detector.
 EXACT_SPEED_SWITCHES`; 1.23x for GSMR-CNN's ResNet-50 step on an H200); ``tiny`` keeps the
@@ -41,7 +44,7 @@ def get_config() -> dict:
             "decode_cache": True,
         },
         "optim": {
-            "name": "sgd", "lr": 0.02, "momentum": 0.9, "weight_decay": 1e-4, "clip_norm": 5.0, "warmup_steps": 500,
+            "name": "adamw", "lr": 2e-4, "weight_decay": 0.05, "clip_norm": 5.0, "warmup_steps": 200,
             "decay_at": 0.8, "decay_factor": 0.1,
         },
     }
