@@ -353,6 +353,7 @@ def test_resnet_norm_impls_share_parameters_and_function():
 def test_speed_switches_keep_the_gsmr_losses_and_gradients():
     # The detector core's switches (norm_impl, roi_align_impl, nms_impl, proposal_topk) on a
     # tiny float32 GSMR-CNN: same parameter tree, same losses, same gradients to rounding.
+    from jaxtog.models.detector import EXACT_SPEED_SWITCHES
     from jaxtog.models.gsmr import GSMRCNN, compile_once, dummy_batch, init_variables, tiny_config
     base = tiny_config()
     batch = dummy_batch(base, 2, 0)
@@ -365,7 +366,7 @@ def test_speed_switches_keep_the_gsmr_losses_and_gradients():
         return compile_once(fn, variables, batch)(variables, batch)
 
     ref_loss, ref_grad = run(base)
-    for sw in (dict(norm_impl="fused", roi_align_impl="gather_f32", nms_impl="packed", proposal_topk="per_level"),):
+    for sw in (EXACT_SPEED_SWITCHES,):
         cfg = base.replace(**sw)
         shapes = jax.eval_shape(lambda k: init_variables(cfg, k), jax.random.key(0))
         assert jax.tree.structure(shapes) == jax.tree.structure(variables)
