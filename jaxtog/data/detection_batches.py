@@ -105,7 +105,8 @@ class SegmenterBatches(_DetectionBatches):
     def example_spec(self):
         (h, w), i = self.cfg.image_size, self.cfg.max_instances
         return {"image": ((h, w, 3), np.dtype(np.uint8)), "gt_boxes": ((i, 4), np.dtype(np.float32)),
-                "gt_mask_bits": ((i, h, packed_width(w)), np.dtype(np.uint8)), "gt_valid": ((i,), np.dtype(bool)), **_bookkeeping()}
+                "gt_mask_bits": ((i, h, packed_width(w)), np.dtype(np.uint8)), "gt_valid": ((i,), np.dtype(bool)),
+                **_bookkeeping()}
 
     def prepare(self, index, rng, skips):
         sample = self.read(index, skips, need_masks=True)
