@@ -22,8 +22,9 @@ Batch dict (what :class:`jaxtog.models.gsmr.GSMRCNN` trains on): ``scene [B, H, 
 ``target [B, T, T, 3] uint8``, ``gt_boxes [B, I, 4] float32``, ``gt_mask_bits [B, I, H,
 ceil(W / 8)] uint8`` (the instance masks, ``np.packbits`` along W: 8x fewer bytes to copy
 and send to the device, unpacked there; :func:`unpack_mask_bits` on the host), ``gt_valid
-[B, I] bool``, ``gt_grasps [B, I, G, 5] float32``, ``gt_grasp_valid [B, I, G] bool``, plus bookkeeping the model ignores: ``scale [B] float32`` (input pixels
-x scale = batch pixels), ``sample_index [B] int32``, ``target_category [B] int32``.
+[B, I] bool``, ``gt_grasps [B, I, G, 5] float32``, ``gt_grasp_valid [B, I, G] bool``, plus
+bookkeeping the model ignores: ``scale [B] float32`` (input pixels x scale = batch
+pixels), ``sample_index [B] int32``, ``target_category [B] int32``.
 """
 from __future__ import annotations
 
