@@ -406,6 +406,11 @@ def benchmark(args: argparse.Namespace) -> dict:
     trials at the first size, beside it; ``--profile-step`` splits one step into stages."""
     import jax
     from sim import trial_bench as tb
+    t_start = time.perf_counter()
+
+    def at() -> str:    # wall clock since the start: where a long call's time went
+        return f"[{time.perf_counter() - t_start:.0f} s]"
+
     configs = {"new": apply_overrides(tr.default_config(), args.set)}
     sets = {"new": list(args.set)}
     if args.baseline_set:
@@ -423,6 +428,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         raise SystemExit(f"{root}: no ground-truth grasps to benchmark with")
     # one draw: every batch size takes the first trials of it, so a smaller batch is a subset
     order = rng.choice(len(pool), max(sizes), replace=len(pool) < max(sizes))
+    print(f"{len(images)} images, {len(pool):,} ground-truth trials to draw from {at()}", flush=True)
     on_cpu = jax.default_backend() == "cpu"
     cache_dir = tr.use_compile_cache(args.compile_cache)
     cached_before = _count_files(cache_dir)
@@ -431,26 +437,29 @@ def benchmark(args: argparse.Namespace) -> dict:
     n_cpu = args.cpu_trials or 48 * max(procs, 1)
     runs, rows = [], {}
     for cname, cfg in configs.items():
-        print(f"[{cname}] {describe_trial(cfg)}", flush=True)
+        print(f"[{cname}] {describe_trial(cfg)} {at()}", flush=True)
         builder = td.TrialBuilder(cfg)
         modes = [(b, 1) for b in (sizes if cname == "new" else sizes[:1])]
         if cname == "new" and k_groups > 1:
             modes.append((max(sizes), k_groups))
         for b, k in modes:
+            t_build = time.perf_counter()
             groups = builder.build_groups([pool[i] for i in order[:b]], k)
+            t_build = time.perf_counter() - t_build
             if all(g.batch is None for g in groups):
                 raise SystemExit("every benchmark request was skipped: " + groups[0].records[0].skipped)
             t = tb.time_groups(groups, cfg, max_chunk=CPU_MAX_CHUNK if on_cpu else None)
             run = {"config": cname, "batch": b, "layouts": k, "groups": groups, "cfg": cfg, **t}
             runs.append(run)
             print(f"  MJX, batch {b:,}, {describe_groups(groups)}: {t['trials_per_s']:,.0f} trials/s "
-                  f"(compile + first call {t['first_call_s']:.1f} s)", flush=True)
+                  f"(compile + first call {t['first_call_s']:.1f} s; trials built in {t_build:.1f} s) {at()}", flush=True)
         rows[cname] = _benchmark_row(cname, cfg, sets[cname], [r for r in runs if r["config"] == cname],
                                      n_cpu, np.random.default_rng(args.seed + 1), procs)
         r = rows[cname]
         print(f"  CPU MuJoCo, {procs} processes: {r['cpu_trials_per_s']:,.0f} trials/s on {r['cpu_trials']} of the "
-              f"same trials -> ratio {r['ratio']:.1f}x; agreement {100 * r['agreement']:.1f} %; MJX success "
-              f"{100 * (r['success_rate_mjx'] or 0):.1f} %, {r['unstable_mjx']} unstable", flush=True)
+              f"same trials ({r['cpu_check_wall_s']:.0f} s with start-up) -> ratio {r['ratio']:.1f}x; agreement {100 * r['agreement']:.1f} %; MJX success "
+              f"{100 * (r['success_rate_mjx'] or 0):.1f} %, {r['unstable_mjx']} of {r['trials_mjx']:,} unstable "
+              f"{at()}", flush=True)
     dev = jax.local_devices()[0]
     summary = {"device": f"{len(jax.local_devices())} x {getattr(dev, 'device_kind', dev.platform)}",
                "data": str(root), "compile_cache": cache_dir, "compile_cache_files_before": cached_before,
@@ -479,7 +488,9 @@ def _benchmark_row(cname: str, cfg: tr.TrialConfig, sets: list[str], mine: list[
     """One configuration's column: its best MJX run, cross-checked in CPU MuJoCo."""
     from sim import trial_bench as tb
     best = max(mine, key=lambda r: r["trials_per_s"])
+    t0 = time.perf_counter()
     agree = cross_check(best["groups"], best["outs"], cfg, n_cpu, rng, procs)
+    check_wall_s = time.perf_counter() - t0     # with the processes' start and compiles
     outs = [o for o in best["outs"] if o is not None]
     success = np.concatenate([o["success"][~o["unstable"]] for o in outs])
     return {
@@ -489,6 +500,7 @@ def _benchmark_row(cname: str, cfg: tr.TrialConfig, sets: list[str], mine: list[
         "mjx_by_run": [{"batch": r["batch"], "layouts": r["layouts"], "trials_per_s": r["trials_per_s"],
                         "first_call_s": r["first_call_s"], "groups": describe_groups(r["groups"])} for r in mine],
         "cpu_trials_per_s": agree["cpu_trials_per_s"], "cpu_processes": procs, "cpu_trials": agree["trials"],
+        "cpu_check_wall_s": check_wall_s,
         "ratio": best["trials_per_s"] / agree["cpu_trials_per_s"], "agreement": agree["agreement"],
         "disagreements": agree["disagreements"][:20],
         "success_rate_mjx": float(np.mean(success)) if len(success) else None,

@@ -31,7 +31,7 @@ if [ -z "${NO_WHEELS:-}" ] && ls .whl/*.whl >/dev/null 2>&1; then
 fi
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm,power.limit,driver_version --format=csv,noheader \
   || echo "no nvidia-smi: not a GPU machine"
-quiet() { grep -vE "cuda_timer|Delay kernel|slow_operation_alarm|Constant folding an instruction|This isn't necessarily a bug|If you'd like to file a bug|^ *%|^$"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|slow_operation_alarm|Constant folding an instruction|This isn't necessarily a bug|If you'd like to file a bug|^ *%|^$"; }
 CFG=paper; BS=32
 EXTRA="--warm-compile --profile /tmp/prof --profile-variants base,all,quick:base,quick:all --profile-steps 3"
 DETECT="--detect-variants base,all --detect-bf16"

@@ -13,7 +13,7 @@ WD=${1:?usage: bash eval/gpu/composite.sh WORKDIR [UMD_I_ROOT] [SCENES] [SEED]}
 UMD=${2:-/tmp/UMD_i}; SCENES=${3:-200}; SEED=${4:-0}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-quiet() { grep -vE "cuda_timer|Delay kernel|warp|EGL"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|warp|EGL"; }
 DIR=/tmp/composites_${SCENES}_${SEED}
 git log -1 --format='commit %h %cd' 2>/dev/null; date; nvidia-smi --query-gpu=name --format=csv,noheader
 t0=$(date +%s)

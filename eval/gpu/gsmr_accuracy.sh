@@ -15,9 +15,9 @@ echo "dataset: $SCENES scenes in $(( $(date +%s) - t0 )) s"
 for SPLIT in image object; do
   WD=/tmp/runs/gsmr_${CONFIG}_$SPLIT
   python -m train.gsmr --config "$CONFIG" --split $SPLIT --data "$DATA" --workdir "$WD" --steps "$STEPS" \
-      --set train.max_train_seconds=$MAXS --no-progress 2>&1 | grep -vE "cuda_timer|Delay kernel" | tail -8
+      --set train.max_train_seconds=$MAXS --no-progress 2>&1 | grep --line-buffered -vE "cuda_timer|Delay kernel" | tail -8
   cp "$WD/metrics.jsonl" "$OUT/metrics_$SPLIT.jsonl" 2>/dev/null
   python -m eval.gsmr --workdir "$WD" --split $SPLIT --data "$DATA" --max-images 400 --out "$OUT/eval_$SPLIT" \
-      --no-progress 2>&1 | grep -vE "cuda_timer|Delay kernel" | tail -40
+      --no-progress 2>&1 | grep --line-buffered -vE "cuda_timer|Delay kernel" | tail -40
   echo "[$SPLIT done at $(( $(date +%s) - t0 )) s]"
 done

@@ -28,7 +28,7 @@ MODE=${1:-ab}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl"; }
 t0=$(date +%s)
 stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
 TRAIN=/tmp/recipe_train; SEL=/tmp/recipe_sel; TEST=/tmp/recipe_test

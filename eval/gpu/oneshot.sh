@@ -15,7 +15,7 @@ SEG_WD=${SEG_WD:-/tmp/runs/ostog_segmenter_default}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-quiet() { grep -vE "cuda_timer|Delay kernel|warp|EGL"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|warp|EGL"; }
 DATA=/tmp/syn$SCENES
 t0=$(date +%s)
 git log -1 --format='commit %h %cd' 2>/dev/null; date

@@ -19,7 +19,7 @@ SEG_S=${MAXS%%,*}; GRASP_S=${MAXS##*,}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl|DeprecationWarning|return _mask"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl|DeprecationWarning|return _mask"; }
 t0=$(date +%s)
 stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
 DATA=/tmp/ostog_syn$SCENES

@@ -39,8 +39,8 @@ fi
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl|DeprecationWarning" | tr '\r' '\n' \
-          | grep -vE "^\s+[0-9]+/[0-9]+ images"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|mujoco_warp|EGL|absl|DeprecationWarning" | tr '\r' '\n' \
+          | grep --line-buffered -vE "^\s+[0-9]+/[0-9]+ images"; }
 t0=$(date +%s)
 stamp() { echo "[$1 at $(( $(date +%s) - t0 )) s]"; }
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1

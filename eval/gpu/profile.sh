@@ -9,7 +9,7 @@ BB=${1:-8192}; SCENES=${2:-300}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-quiet() { grep -vE "cuda_timer|Delay kernel|mujoco_warp|EGL"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|mujoco_warp|EGL"; }
 t0=$(date +%s)
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 for CFG in ${CFGS:-paper}; do

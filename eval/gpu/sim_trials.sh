@@ -22,7 +22,7 @@ MODE=${1:-gt}; SCENES=${2:-2000}
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-quiet() { grep -vE "cuda_timer|Delay kernel|warp|EGL"; }
+quiet() { grep --line-buffered -vE "cuda_timer|Delay kernel|warp|EGL"; }
 DATA=/tmp/syn$SCENES
 t0=$(date +%s)
 [ -f "$DATA/COMPLETE" ] || python -m sim.make_dataset --out "$DATA" --scenes "$SCENES" --seed 0 --workers 16 \

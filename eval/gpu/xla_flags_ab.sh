@@ -12,7 +12,9 @@
 #                  no host round trip per NMS / sampling iteration)
 #   lhs            --xla_gpu_enable_latency_hiding_scheduler=true
 #   default        again
-# A flag this XLA does not know ends that process: its row then says so. CONFIG=tiny BS=2 runs
+# A flag this XLA does not know ends that process: its row then says so. Each process is held to
+# the time left by `timeout`, not by bench_gsmr's own estimate (its prior of ~190 s for a cold
+# `paper` start skipped settings 3-5 on the H100 on 2026-12-24, where a later process took 80 s). CONFIG=tiny BS=2 runs
 # the flow on a CPU (where the GPU flags are unknown to the CPU backend, and ignored or fatal).
 # Writes $OUT/xla_<n>_<setting>.json and prints images/s per setting with the ratio to the mean of the two defaults.
 set -uo pipefail
@@ -31,7 +33,7 @@ for s in "${SETTINGS[@]}"; do
   if [ "$left" -lt 60 ]; then echo "$n $name: skipped, $left s left of the budget"; continue; fi
   echo "== $n $name: XLA_FLAGS='$flags'"
   XLA_FLAGS="$flags" timeout $((left - 10)) python -m eval.bench_gsmr --config "$CFG" --batch-size "$BS" --steps 10 \
-      --no-torch --variants "$VARIANT" --detect-variants "" --deadline-at $((END - 15)) \
+      --no-torch --variants "$VARIANT" --detect-variants "" \
       --json "$OUT/xla_${n}_$name.json" 2>&1 | grep -E "img/s|rror|nknown" | tail -3
   # a process that died (an unknown flag, a crash) still gets its row: "(no result)"
   [ -f "$OUT/xla_${n}_$name.json" ] || printf '{"xla_flags": "%s", "variants": []}\n' "$flags" > "$OUT/xla_${n}_$name.json"
@@ -44,6 +46,8 @@ rows = []
 for f in sorted(Path(sys.argv[1]).glob("xla_*.json"), key=lambda p: int(p.stem.split("_")[1])):
     d = json.loads(f.read_text())
     v = d["variants"][0] if d.get("variants") else None
+    if v is not None and "images_per_s" not in v:       # skipped or failed inside bench_gsmr
+        v = None
     rows.append((f.stem.split("_", 2)[2], d.get("xla_flags", ""), v))
 defaults = [v["images_per_s"] for n, _, v in rows if v and n == "default"]
 base = sum(defaults) / len(defaults) if defaults else None     # both defaults: drift within the call
