@@ -1,9 +1,12 @@
-"""Dense CRF: exact against a brute-force mean field, and it sharpens a blurred mask."""
+"""Dense CRF: exact against a brute-force mean field, its bilateral weights equal to the
+per-tap loop they replaced, and it sharpens a blurred mask."""
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtog.models.crf import CRFParams, bilateral_filter, bilateral_weights, dense_crf
+from jaxtog.models.crf import CRFParams, _offsets, bilateral_filter, bilateral_weights, dense_crf
 
 
 def _brute_mean_field(unary, image, p: CRFParams):
@@ -41,6 +44,37 @@ def test_matches_brute_force_when_window_covers_image(labels):
     ours = np.asarray(dense_crf(unary[None], image[None], p))[0]
     ref = _brute_mean_field(unary, image, p)
     np.testing.assert_allclose(ours, ref, atol=1e-4)
+
+
+def _bilateral_weights_loop(image: jnp.ndarray, sxy: float, srgb: float, radius: int,
+                           dilation: int = 1) -> jnp.ndarray:
+    """The library's form before 2026-12-24: one loop step per tap (the oracle)."""
+    b, h, w, _ = image.shape
+    m = radius * dilation
+    padded = jnp.pad(image, ((0, 0), (m, m), (m, m), (0, 0)))
+    inside = jnp.pad(jnp.ones((b, h, w), image.dtype), ((0, 0), (m, m), (m, m)))
+    offs = jnp.asarray(_offsets(radius, dilation), jnp.int32)
+
+    def body(t, out):
+        oy, ox = offs[t, 0], offs[t, 1]
+        nb = jax.lax.dynamic_slice(padded, (0, m + oy, m + ox, 0), (b, h, w, 3))
+        ok = jax.lax.dynamic_slice(inside, (0, m + oy, m + ox), (b, h, w))
+        d2 = jnp.sum(jnp.square(image - nb), axis=-1) / (2.0 * srgb * srgb)
+        s2 = (oy * oy + ox * ox).astype(jnp.float32) / (2.0 * sxy * sxy)
+        return jax.lax.dynamic_update_index_in_dim(out, jnp.exp(-d2 - s2) * ok, t, axis=1)
+
+    return jax.lax.fori_loop(0, offs.shape[0], body, jnp.zeros((b, offs.shape[0], h, w), jnp.float32))
+
+
+@pytest.mark.parametrize("radius,dilation", [(3, 1), (5, 1), (2, 2)])
+def test_bilateral_weights_equal_the_per_tap_loop(radius, dilation):
+    rng = np.random.default_rng(4)
+    image = jnp.asarray(rng.integers(0, 255, (2, 20, 24, 3)).astype(np.float32))
+    fast = jax.jit(bilateral_weights, static_argnums=(1, 2, 3, 4))(image, 2.5, 13.0, radius, dilation)
+    loop = jax.jit(_bilateral_weights_loop, static_argnums=(1, 2, 3, 4))(image, 2.5, 13.0, radius, dilation)
+    assert fast.shape == (2, (2 * radius + 1) ** 2, 20, 24)
+    # Not bit for bit: XLA's CPU exp differs by a few ulps between the two programs.
+    np.testing.assert_allclose(np.asarray(fast), np.asarray(loop), rtol=2e-5, atol=1e-7)
 
 
 def test_bilateral_filter_of_constant_is_kernel_sum():

@@ -100,17 +100,18 @@ def bilateral_weights(image: jnp.ndarray, sxy: float, srgb: float, radius: int,
     m = radius * dilation
     padded = jnp.pad(image, ((0, 0), (m, m), (m, m), (0, 0)))
     inside = jnp.pad(jnp.ones((b, h, w), image.dtype), ((0, 0), (m, m), (m, m)))
-    offs = jnp.asarray(_offsets(radius, dilation), jnp.int32)
-
-    def body(t, out):
-        oy, ox = offs[t, 0], offs[t, 1]
-        nb = jax.lax.dynamic_slice(padded, (0, m + oy, m + ox, 0), (b, h, w, 3))
-        ok = jax.lax.dynamic_slice(inside, (0, m + oy, m + ox), (b, h, w))
+    # Every tap from static slices, stacked once: the weights are computed once per image,
+    # and a loop over the T taps (121 at radius 5) costs T sequential steps on a GPU --
+    # about as many as all the mean-field iterations together. Same values as that loop
+    # (tests/test_crf.py keeps it as the oracle).
+    taps = []
+    for oy, ox in _offsets(radius, dilation):
+        nb = jax.lax.slice(padded, (0, m + oy, m + ox, 0), (b, m + oy + h, m + ox + w, 3))
+        ok = jax.lax.slice(inside, (0, m + oy, m + ox), (b, m + oy + h, m + ox + w))
         d2 = jnp.sum(jnp.square(image - nb), axis=-1) / (2.0 * srgb * srgb)
-        s2 = (oy * oy + ox * ox).astype(jnp.float32) / (2.0 * sxy * sxy)
-        return jax.lax.dynamic_update_index_in_dim(out, jnp.exp(-d2 - s2) * ok, t, axis=1)
-
-    return jax.lax.fori_loop(0, offs.shape[0], body, jnp.zeros((b, offs.shape[0], h, w), jnp.float32))
+        s2 = jnp.asarray(oy * oy + ox * ox, jnp.int32).astype(jnp.float32) / (2.0 * sxy * sxy)
+        taps.append(jnp.exp(-d2 - s2) * ok)
+    return jnp.stack(taps, axis=1)
 
 
 def bilateral_filter(x: jnp.ndarray, weights: jnp.ndarray, radius: int,
