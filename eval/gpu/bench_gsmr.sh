@@ -45,7 +45,7 @@ case $MODE in
 esac
 python -m eval.bench_gsmr --config $CFG --batch-size $BS --steps 10 --torch $TORCH --torch-steps 10 \
     --variants $VARIANTS $DETECT $EXTRA \
-    --deadline-at $((END - 25)) --json "$OUT/bench.json" 2>&1 | quiet | grep -v '^{' | tee "$OUT/log.txt" | tail -n 25
+    --deadline-at $((END - 25)) --json "$OUT/bench.json" 2>&1 | quiet | grep --line-buffered -v '^{' | tee "$OUT/log.txt" | tail -n 25
 echo "[bench done at $(( $(date +%s) - T0 )) s]"
 LEFT=$((END - $(date +%s)))
 if [ "$LEFT" -gt 170 ] && [ "$MODE" = paper ]; then

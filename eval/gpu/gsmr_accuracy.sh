@@ -10,7 +10,7 @@ export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 DATA=/tmp/syn$SCENES
 t0=$(date +%s)
-python -m sim.make_dataset --out "$DATA" --scenes "$SCENES" --seed 0 --workers 16 --no-progress 2>&1 | grep -v EGL | tail -3
+python -m sim.make_dataset --out "$DATA" --scenes "$SCENES" --seed 0 --workers 16 --no-progress 2>&1 | grep --line-buffered -v EGL | tail -3
 echo "dataset: $SCENES scenes in $(( $(date +%s) - t0 )) s"
 for SPLIT in image object; do
   WD=/tmp/runs/gsmr_${CONFIG}_$SPLIT

@@ -47,7 +47,7 @@ recipe_args() {   # the two recipes compared; everything else is the `quick` con
 
 evaluate() {   # WORKDIR DATA NAME: Tables I/II at the protocol threshold (0.9 / 0.7) and at 0.05, one prediction
   python -m eval.gsmr --workdir "$1" --split "$SPLIT" --data "$2" --test-split all_0 \
-      --out "$OUT/$3" --no-progress 2>&1 | quiet | grep -E "^(box|mask) |Table|queries|model:|threshold"
+      --out "$OUT/$3" --no-progress 2>&1 | quiet | grep --line-buffered -E "^(box|mask) |Table|queries|model:|threshold"
 }
 
 render() {   # DIR SCENES SEED, skipped when a complete copy is already there (a warm machine)

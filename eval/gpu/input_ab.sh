@@ -24,7 +24,7 @@ for TREE in "$PWD" ${OLD:+"$OLD"}; do
   WD=/tmp/runs/ab_$(basename "$TREE"); rm -rf "$WD"
   EXTRA=""; [ "$TREE" = "$PWD" ] && EXTRA=$REF_SET
   (cd "$TREE" && PYTHONPATH=/tmp/site:$TREE python -m train.segmenter --config "$CONFIG" --data "$DATA" --workdir "$WD" \
-      --set train.max_train_seconds=$MAXS --set train.log_every=20 $EXTRA --no-progress 2>&1 | grep -E "finished|stopped|rror" | tail -2)
+      --set train.max_train_seconds=$MAXS --set train.log_every=20 $EXTRA --no-progress 2>&1 | grep --line-buffered -E "finished|stopped|rror" | tail -2)
   python3 - "$WD/metrics.jsonl" "$TREE" <<'PY'
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])][1:]    # the first window holds the compile

@@ -14,7 +14,7 @@ t0=$(date +%s)
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 for CFG in ${CFGS:-paper}; do
   python -m eval.bench_gsmr --config $CFG --batch-size 32 --steps 6 --no-torch --infer-iters 20 \
-      --profile /tmp/prof_$CFG 2>&1 | quiet | grep -v '^{' | tail -75
+      --profile /tmp/prof_$CFG 2>&1 | quiet | grep --line-buffered -v '^{' | tail -75
   echo "[$CFG done at $(( $(date +%s) - t0 )) s]"
 done
 DATA=/tmp/syn$SCENES

@@ -34,7 +34,7 @@ for s in "${SETTINGS[@]}"; do
   echo "== $n $name: XLA_FLAGS='$flags'"
   XLA_FLAGS="$flags" timeout $((left - 10)) python -m eval.bench_gsmr --config "$CFG" --batch-size "$BS" --steps 10 \
       --no-torch --variants "$VARIANT" --detect-variants "" \
-      --json "$OUT/xla_${n}_$name.json" 2>&1 | grep -E "img/s|rror|nknown" | tail -3
+      --json "$OUT/xla_${n}_$name.json" 2>&1 | grep --line-buffered -E "img/s|rror|nknown" | tail -3
   # a process that died (an unknown flag, a crash) still gets its row: "(no result)"
   [ -f "$OUT/xla_${n}_$name.json" ] || printf '{"xla_flags": "%s", "variants": []}\n' "$flags" > "$OUT/xla_${n}_$name.json"
   echo "   [$(( $(date +%s) - T0 )) s]"
