@@ -279,7 +279,8 @@ def encode_references_all(extractor, ws: dict, config: ac.AffCorrsConfig, poses:
                 m = len(sel)
                 sel = np.concatenate([sel, np.repeat(sel[:1], PART_CHUNK - m, 0)])   # one shape
                 pc, pv = ac.part_clusters(jax.random.fold_in(kkey, c0), flat[sel[:, 0]],
-                                          cells[sel[:, 0], sel[:, 1]], kk, config.kmeans_iters, config.kmeans_tol)
+                                          cells[sel[:, 0], sel[:, 1]], kk, config.kmeans_iters, config.kmeans_tol,
+                                          config.kmeans_init)
                 cents[sel[:m, 0], sel[:m, 1]] = np.asarray(pc)[:m]
                 cvalid[sel[:m, 0], sel[:m, 1]] = np.asarray(pv)[:m]
             entry[name + "_cents"], entry[name + "_cvalid"] = cents, cvalid

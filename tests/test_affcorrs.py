@@ -201,3 +201,14 @@ def test_extractor_registry_errors_are_clear(tmp_path):
         make_extractor("dino_vits8")
     with pytest.raises(FileNotFoundError, match="no DINO checkpoint"):
         make_extractor("dino_vits8", checkpoint=str(tmp_path / "missing.pth"))
+
+
+def test_random_kmeans_seeding_transfers_the_part_too(model):
+    """``kmeans_init="random"`` (AffCorrs' seeding) on the same tools: the part still lands."""
+    ref_img, ref_obj, ref_head = _tool(64, 20, 46, 8)
+    tgt_img, tgt_obj, tgt_head = _tool(64, 115, 38, 7, centre=(30, 33))
+    rand = ac.AffCorrs(model.extractor, dataclasses.replace(model.config, kmeans_init="random"))
+    pred = rand.transfer(ref_img, ref_obj, ref_head, tgt_img, tgt_obj, clip=True)
+    assert (pred & tgt_head).sum() / (pred | tgt_head).sum() > 0.7
+    with pytest.raises(ValueError, match="kmeans_init"):
+        dataclasses.replace(model.config, kmeans_init="kmeans++")

@@ -64,3 +64,36 @@ def test_tolerance_stops_at_the_same_fixed_point(toy):
     one = np.asarray(cosine_kmeans(key, x, valid, k=K, iters=1, tol=1e-4)[0])
     zero = np.asarray(cosine_kmeans(key, x, valid, k=K, iters=0)[0])
     assert np.abs(one - zero).max() > 1e-3
+
+
+def test_random_init_draws_distinct_valid_points_in_one_step(toy):
+    """AffCorrs' seeding (random data points) draws k distinct valid points: never padding,
+    never one point twice while enough valid points exist."""
+    from jaxtog.models.kmeans import _random_init
+    x, valid, _, _ = toy
+    for seed in range(5):
+        for b in range(2):
+            seeds = np.asarray(_random_init(jax.random.PRNGKey(seed), x[b], valid[b], 8))
+            rows = [int(np.flatnonzero((x[b] == s).all(1))[0]) for s in seeds]
+            assert all(valid[b][r] for r in rows) and len(set(rows)) == 8
+    # Sets with fewer valid points than k repeat them; the repeats end invalid clusters.
+    few = np.zeros((1, 10, 4), np.float32)
+    few[0, :, 0] = 1.0
+    few[0, 1, :2] = (0.0, 1.0)
+    v = np.zeros((1, 10), bool)
+    v[0, :2] = True
+    cents, labels, cvalid = map(np.asarray, cosine_kmeans(jax.random.PRNGKey(0), few, v, k=4, init="random"))
+    assert int(cvalid.sum()) == 2 and labels[0, 0] != labels[0, 1] and (labels[0, 2:] == -1).all()
+
+
+def test_random_init_converges_and_unknown_init_is_refused(toy):
+    x, valid, _, _ = toy
+    cents, labels, cvalid = map(np.asarray, cosine_kmeans(jax.random.PRNGKey(1), x, valid, k=K, iters=50,
+                                                          init="random"))
+    np.testing.assert_allclose(np.linalg.norm(cents[cvalid], axis=-1), 1.0, atol=1e-5)
+    assert (labels[valid] >= 0).all() and (labels[~valid] == -1).all()
+    # A fixed point of Lloyd's step: one more step moves no centroid.
+    again = np.asarray(cosine_kmeans(jax.random.PRNGKey(1), x, valid, k=K, iters=51, init="random")[0])
+    np.testing.assert_allclose(again, cents, atol=1e-5)
+    with pytest.raises(ValueError, match="init"):
+        cosine_kmeans(jax.random.PRNGKey(1), x, valid, k=K, init="kmeans++")

@@ -76,6 +76,9 @@ class AffCorrsConfig:
     contrast: bool = False
     kmeans_iters: int = 300           # AffCorrs: fast-pytorch-kmeans, max_iter 300, tol 1e-4
     kmeans_tol: float = 1e-4
+    # "++" (k-means++: this project's choice until 2026-12-24, k sequential steps per
+    # clustering) or "random" (random data points: fast-pytorch-kmeans' default, AffCorrs')
+    kmeans_init: str = "++"
     log_bin: bool = False             # AffCorrs' log-binned descriptors (applied to cached raw grids)
     strict_mask: bool = False
     saliency_threshold: float | None = 0.065
@@ -87,6 +90,8 @@ class AffCorrsConfig:
     def __post_init__(self):
         if self.upsample not in ("nearest", "bilinear"):
             raise ValueError(f"upsample must be 'nearest' or 'bilinear', got {self.upsample!r}")
+        if self.kmeans_init not in ("++", "random"):
+            raise ValueError(f"kmeans_init must be '++' or 'random', got {self.kmeans_init!r}")
 
 
 # ----------------------------------------------------------------------------- steps
@@ -124,15 +129,16 @@ def point_budget(valid) -> int:
 
 
 def part_clusters(key: jax.Array, desc: jnp.ndarray, part: jnp.ndarray, k: int,
-                  iters: int = 20, tol: float = 0.0) -> tuple[jnp.ndarray, jnp.ndarray]:
+                  iters: int = 20, tol: float = 0.0, init: str = "++") -> tuple[jnp.ndarray, jnp.ndarray]:
     """Cosine k-means of the part's cells: ``desc [B, P, D]``, ``part [B, P] bool`` ->
     centroids ``[B, k, D]``, cluster validity ``[B, k]`` (host-side: picks the budget)."""
-    cents, _, valid = cosine_kmeans(key, desc, part, k=k, iters=iters, max_points=point_budget(part), tol=tol)
+    cents, _, valid = cosine_kmeans(key, desc, part, k=k, iters=iters, max_points=point_budget(part), tol=tol,
+                                    init=init)
     return cents, valid
 
 
 def target_clusters(key: jax.Array, desc: jnp.ndarray, fg: jnp.ndarray, k_fg: int,
-                    k_bg: int, iters: int = 20, strict: bool = False, tol: float = 0.0):
+                    k_bg: int, iters: int = 20, strict: bool = False, tol: float = 0.0, init: str = "++"):
     """Foreground/background clusters of target crops.
 
     Args:
@@ -141,6 +147,7 @@ def target_clusters(key: jax.Array, desc: jnp.ndarray, fg: jnp.ndarray, k_fg: in
         otherwise (AffCorrs, with a given mask or with saliency alike) every cell takes
         the argmax over [foreground similarities, best background similarity].
       iters, tol: k-means iterations (the most, with ``tol > 0``) and stopping tolerance.
+      init: k-means seeding (:func:`~jaxtog.models.kmeans.cosine_kmeans`).
 
     Returns:
       centroids ``[B, k_fg, D]``, cluster validity ``[B, k_fg]``, labels ``[B, P] int32``
@@ -148,14 +155,14 @@ def target_clusters(key: jax.Array, desc: jnp.ndarray, fg: jnp.ndarray, k_fg: in
     """
     kf, kb = jax.random.split(key)
     cents, labels_fg, valid = cosine_kmeans(kf, desc, fg, k=k_fg, iters=iters, max_points=point_budget(fg),
-                                            tol=tol)
+                                            tol=tol, init=init)
     if strict:
         labels = jnp.where(fg, labels_fg, k_fg)
         return cents, valid, labels
     # AffCorrs fits the background on every 8th background descriptor.
     sub = (~fg) & (jnp.arange(fg.shape[1]) % 8 == 0)
     bg_cents, _, bg_valid = cosine_kmeans(kb, desc, sub, k=k_bg, iters=iters, max_points=point_budget(sub),
-                                          tol=tol)
+                                          tol=tol, init=init)
     sim_fg = jnp.where(valid[:, None, :], jnp.einsum("bpd,bkd->bpk", desc, cents), -jnp.inf)
     sim_bg = jnp.where(bg_valid[:, None, :], jnp.einsum("bpd,bkd->bpk", desc, bg_cents), -jnp.inf)
     both = jnp.concatenate([sim_fg, jnp.max(sim_bg, -1, keepdims=True)], -1)
@@ -438,12 +445,13 @@ def encode_references(extractor, images: np.ndarray, objs: np.ndarray, parts: np
     partc = cell_masks(parts, g).reshape(b, -1) & objc
     flat = prepare(desc, config)
     kp, kr = jax.random.split(key)
-    pc, pv = part_clusters(kp, flat, partc, config.k_part, config.kmeans_iters, config.kmeans_tol)
+    pc, pv = part_clusters(kp, flat, partc, config.k_part, config.kmeans_iters, config.kmeans_tol, config.kmeans_init)
     out = {"desc": desc.reshape(b, g * g, d), "valid": jnp.ones((b, g * g), bool), "part": partc,
            "part_cents": pc, "part_cvalid": pv, "embed": embed}
     if config.contrast:
         rest = objc & ~partc
-        rc, rv = part_clusters(kr, flat, rest, config.k_rest, config.kmeans_iters, config.kmeans_tol)
+        rc, rv = part_clusters(kr, flat, rest, config.k_rest, config.kmeans_iters, config.kmeans_tol,
+                               config.kmeans_init)
         out.update(rest=rest, rest_cents=rc, rest_cvalid=rv)
     return out
 
@@ -471,7 +479,8 @@ def encode_targets(extractor, images: np.ndarray, fg: np.ndarray, config: AffCor
     flat = prepare(desc, config)
     cents, cvalid, labels = target_clusters(key, flat, fgc.reshape(b, -1), config.k_target,
                                             config.k_target_bg, config.kmeans_iters,
-                                            strict=config.strict_mask, tol=config.kmeans_tol)
+                                            strict=config.strict_mask, tol=config.kmeans_tol,
+                                            init=config.kmeans_init)
     return {"cents": cents, "cvalid": cvalid, "labels": labels, "image": jnp.asarray(images),
             "fg": jnp.asarray(fg), "embed": embed}
 

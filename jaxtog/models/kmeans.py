@@ -54,13 +54,32 @@ def _compact(x: jnp.ndarray, valid: jnp.ndarray, n: int) -> tuple[jnp.ndarray, j
     return x[order], valid[order]
 
 
+def _random_init(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int) -> jnp.ndarray:
+    """``k`` distinct valid points drawn uniformly: ``[N, D] -> [K, D]``. Random data points
+    are fast-pytorch-kmeans' default seeding (``init_method="random"``), the k-means AffCorrs
+    calls; here they are drawn without replacement.
+
+    One Gumbel top-k, no loop: k-means++ takes ``k`` sequential steps, and each is a kernel
+    launch on a GPU. With fewer than ``k`` valid points the draw repeats them; a repeated
+    centroid loses every tie to its first copy, wins no points and ends invalid (as in
+    :func:`_plus_plus_init`).
+    """
+    scores = jnp.where(valid, jax.random.gumbel(key, valid.shape), -jnp.inf)
+    order = jnp.argsort(-scores)[:k]                      # valid points first, in draw order
+    n = jnp.maximum(jnp.sum(valid), 1)
+    return x[order[jnp.arange(k) % n]]
+
+
+INITS = ("++", "random")
+
+
 def _kmeans_one(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int, iters: int,
-                max_points: int | None, tol: float):
+                max_points: int | None, tol: float, init: str = "++"):
     x = l2_normalize(x) * valid[:, None]
     full_x, full_valid = x, valid
     if max_points is not None and max_points < x.shape[0]:
         x, valid = _compact(x, valid, max_points)
-    cents = _plus_plus_init(key, x, valid, k)
+    cents = (_plus_plus_init if init == "++" else _random_init)(key, x, valid, k)
 
     def assign(cents):
         sim = x @ cents.T                                  # [N, K]
@@ -94,9 +113,9 @@ def _kmeans_one(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int, iter
     return cents, jnp.where(full_valid, labels, -1), counts > 0
 
 
-@partial(jax.jit, static_argnames=("k", "iters", "max_points", "tol"))
+@partial(jax.jit, static_argnames=("k", "iters", "max_points", "tol", "init"))
 def cosine_kmeans(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int,
-                  iters: int = 20, max_points: int | None = None, tol: float = 0.0
+                  iters: int = 20, max_points: int | None = None, tol: float = 0.0, init: str = "++"
                   ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Spherical k-means of a batch of padded point sets.
 
@@ -111,11 +130,15 @@ def cosine_kmeans(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int,
       max_points: if set, cluster only the first ``max_points`` valid points of each set
         (all of them when no set has more): padded sets of mostly invalid points cost
         ``max_points`` instead of ``N`` per iteration. Labels still cover all points.
+      init: the seeding, ``"++"`` (k-means++ on the cosine distance, ``k`` sequential
+        steps) or ``"random"`` (``k`` distinct valid points, one draw: AffCorrs').
 
     Returns:
       centroids ``[B, K, D]`` unit vectors, labels ``[B, N] int32`` (-1 on padding) and
       cluster_valid ``[B, K] bool`` (the cluster has at least one point).
     """
+    if init not in INITS:
+        raise ValueError(f"k-means init must be one of {INITS}, got {init!r}")
     keys = jax.random.split(key, x.shape[0])
     valid = valid.astype(bool)
-    return jax.vmap(lambda kk, xx, vv: _kmeans_one(kk, xx, vv, k, iters, max_points, tol))(keys, x, valid)
+    return jax.vmap(lambda kk, xx, vv: _kmeans_one(kk, xx, vv, k, iters, max_points, tol, init))(keys, x, valid)
