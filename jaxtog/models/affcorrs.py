@@ -42,7 +42,7 @@ import numpy as np
 
 from jaxtog.models.crf import CRFParams, dense_crf
 from jaxtog.models.extractors import log_bin
-from jaxtog.models.kmeans import cosine_kmeans, l2_normalize
+from jaxtog.models.kmeans import INITS as KMEANS_INITS, cosine_kmeans, l2_normalize
 
 ANGLES: tuple[int, ...] = (0, 45, 90, 135, 180, 225, 270, 315)
 
@@ -76,8 +76,9 @@ class AffCorrsConfig:
     contrast: bool = False
     kmeans_iters: int = 300           # AffCorrs: fast-pytorch-kmeans, max_iter 300, tol 1e-4
     kmeans_tol: float = 1e-4
-    # "++" (k-means++: this project's choice until 2026-12-24, k sequential steps per
-    # clustering) or "random" (random data points: fast-pytorch-kmeans' default, AffCorrs')
+    # "++" (k-means++, the default: better on the synthetic selection set, docs/performance.md)
+    # or "random" (random data points: fast-pytorch-kmeans' default, AffCorrs'; no sequential
+    # seeding steps, which cost a kernel launch each on a GPU)
     kmeans_init: str = "++"
     log_bin: bool = False             # AffCorrs' log-binned descriptors (applied to cached raw grids)
     strict_mask: bool = False
@@ -90,8 +91,8 @@ class AffCorrsConfig:
     def __post_init__(self):
         if self.upsample not in ("nearest", "bilinear"):
             raise ValueError(f"upsample must be 'nearest' or 'bilinear', got {self.upsample!r}")
-        if self.kmeans_init not in ("++", "random"):
-            raise ValueError(f"kmeans_init must be '++' or 'random', got {self.kmeans_init!r}")
+        if self.kmeans_init not in KMEANS_INITS:
+            raise ValueError(f"kmeans_init must be one of {KMEANS_INITS}, got {self.kmeans_init!r}")
 
 
 # ----------------------------------------------------------------------------- steps

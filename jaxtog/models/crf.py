@@ -102,8 +102,8 @@ def bilateral_weights(image: jnp.ndarray, sxy: float, srgb: float, radius: int,
     inside = jnp.pad(jnp.ones((b, h, w), image.dtype), ((0, 0), (m, m), (m, m)))
     # Every tap from static slices, stacked once: the weights are computed once per image,
     # and a loop over the T taps (121 at radius 5) costs T sequential steps on a GPU --
-    # about as many as all the mean-field iterations together. Same values as that loop
-    # (tests/test_crf.py keeps it as the oracle).
+    # about as many as all the mean-field iterations together. The values equal that loop's
+    # within a few ulps of exp (tests/test_crf.py keeps the loop as the oracle).
     taps = []
     for oy, ox in _offsets(radius, dilation):
         nb = jax.lax.slice(padded, (0, m + oy, m + ox, 0), (b, m + oy + h, m + ox + w, 3))
