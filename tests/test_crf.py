@@ -67,14 +67,13 @@ def _bilateral_weights_loop(image: jnp.ndarray, sxy: float, srgb: float, radius:
 
 
 @pytest.mark.parametrize("radius,dilation", [(3, 1), (5, 1), (2, 2)])
-def test_bilateral_weights_equal_the_per_tap_loop(radius, dilation):
+def test_bilateral_weights_equal_the_per_tap_loop_bit_for_bit(radius, dilation):
     rng = np.random.default_rng(4)
     image = jnp.asarray(rng.integers(0, 255, (2, 20, 24, 3)).astype(np.float32))
     fast = jax.jit(bilateral_weights, static_argnums=(1, 2, 3, 4))(image, 2.5, 13.0, radius, dilation)
     loop = jax.jit(_bilateral_weights_loop, static_argnums=(1, 2, 3, 4))(image, 2.5, 13.0, radius, dilation)
     assert fast.shape == (2, (2 * radius + 1) ** 2, 20, 24)
-    # Not bit for bit: XLA's CPU exp differs by a few ulps between the two programs.
-    np.testing.assert_allclose(np.asarray(fast), np.asarray(loop), rtol=2e-5, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(fast), np.asarray(loop))
 
 
 def test_bilateral_filter_of_constant_is_kernel_sum():

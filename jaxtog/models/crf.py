@@ -100,18 +100,25 @@ def bilateral_weights(image: jnp.ndarray, sxy: float, srgb: float, radius: int,
     m = radius * dilation
     padded = jnp.pad(image, ((0, 0), (m, m), (m, m), (0, 0)))
     inside = jnp.pad(jnp.ones((b, h, w), image.dtype), ((0, 0), (m, m), (m, m)))
-    # Every tap from static slices, stacked once: the weights are computed once per image,
-    # and a loop over the T taps (121 at radius 5) costs T sequential steps on a GPU --
-    # about as many as all the mean-field iterations together. The values equal that loop's
-    # within a few ulps of exp (tests/test_crf.py keeps the loop as the oracle).
-    taps = []
-    for oy, ox in _offsets(radius, dilation):
-        nb = jax.lax.slice(padded, (0, m + oy, m + ox, 0), (b, m + oy + h, m + ox + w, 3))
-        ok = jax.lax.slice(inside, (0, m + oy, m + ox), (b, m + oy + h, m + ox + w))
-        d2 = jnp.sum(jnp.square(image - nb), axis=-1) / (2.0 * srgb * srgb)
-        s2 = jnp.asarray(oy * oy + ox * ox, jnp.int32).astype(jnp.float32) / (2.0 * sxy * sxy)
-        taps.append(jnp.exp(-d2 - s2) * ok)
-    return jnp.stack(taps, axis=1)
+    n = 2 * radius + 1
+
+    # One loop step per window row, its n taps from static slices (as bilateral_filter does):
+    # a step per tap is T = n^2 sequential steps (121 at radius 5), each a kernel launch on a
+    # GPU, and all T taps unrolled compile ~5x slower on the CPU (8-10 s more per shape).
+    def row(i, out):
+        oy = (i - radius) * dilation
+        rows = jax.lax.dynamic_slice_in_dim(padded, m + oy, h, axis=1)        # [B, H, W + 2m, 3]
+        ok_rows = jax.lax.dynamic_slice_in_dim(inside, m + oy, h, axis=1)     # [B, H, W + 2m]
+        taps = []
+        for j in range(n):
+            ox = (j - radius) * dilation
+            nb = rows[:, :, m + ox:m + ox + w]
+            d2 = jnp.sum(jnp.square(image - nb), axis=-1) / (2.0 * srgb * srgb)
+            s2 = (oy * oy + ox * ox).astype(jnp.float32) / (2.0 * sxy * sxy)
+            taps.append(jnp.exp(-d2 - s2) * ok_rows[:, :, m + ox:m + ox + w])
+        return jax.lax.dynamic_update_slice_in_dim(out, jnp.stack(taps, axis=1), i * n, axis=1)
+
+    return jax.lax.fori_loop(0, n, row, jnp.zeros((b, n * n, h, w), jnp.float32))
 
 
 def bilateral_filter(x: jnp.ndarray, weights: jnp.ndarray, radius: int,
