@@ -435,7 +435,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     k_groups = 4 if args.layout_groups is None else args.layout_groups
     procs = args.cpu_procs if args.cpu_procs is not None else (os.cpu_count() or 1)
     n_cpu = args.cpu_trials or 48 * max(procs, 1)
-    runs, rows = [], {}
+    runs, rows, profile = [], {}, None
     for cname, cfg in configs.items():
         print(f"[{cname}] {describe_trial(cfg)} {at()}", flush=True)
         builder = td.TrialBuilder(cfg)
@@ -453,6 +453,11 @@ def benchmark(args: argparse.Namespace) -> dict:
             runs.append(run)
             print(f"  MJX, batch {b:,}, {describe_groups(groups)}: {t['trials_per_s']:,.0f} trials/s "
                   f"(compile + first call {t['first_call_s']:.1f} s; trials built in {t_build:.1f} s) {at()}", flush=True)
+        if cname == "new" and args.profile_step:
+            # before any CPU cross-check: a call cut off at its limit still has the profile
+            profile = _step_profile(tb, next(r for r in runs if r["config"] == "new" and r["layouts"] == 1))
+            print(f"{profile_line(profile) if 'ms' in profile else 'step profile failed: ' + profile['error']} {at()}",
+                  flush=True)
         rows[cname] = _benchmark_row(cname, cfg, sets[cname], [r for r in runs if r["config"] == cname],
                                      n_cpu, np.random.default_rng(args.seed + 1), procs)
         r = rows[cname]
@@ -463,24 +468,24 @@ def benchmark(args: argparse.Namespace) -> dict:
     dev = jax.local_devices()[0]
     summary = {"device": f"{len(jax.local_devices())} x {getattr(dev, 'device_kind', dev.platform)}",
                "data": str(root), "compile_cache": cache_dir, "compile_cache_files_before": cached_before,
-               "runs": rows, "step_profile_ms": None}
+               "runs": rows, "step_profile_ms": profile}
     print(benchmark_table(summary), flush=True)
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     path = outdir / "sim_benchmark.json"
-    path.write_text(json.dumps(_jsonable(summary), indent=1))      # again below, with the profile
-    if args.profile_step:
-        first = next(r for r in runs if r["config"] == "new" and r["layouts"] == 1)
-        g = next(g for g in first["groups"] if g.batch is not None)
-        try:
-            summary["step_profile_ms"] = {"batch": len(g.batch), "ms": tb.step_profile(g, first["cfg"])}
-            print(profile_line(summary["step_profile_ms"]))
-        except Exception as e:  # noqa: BLE001 -- the profile is a diagnostic: keep the table and JSON
-            summary["step_profile_ms"] = {"error": f"{type(e).__name__}: {e}"}
-            print(f"step profile failed: {type(e).__name__}: {e}")
     path.write_text(json.dumps(_jsonable(summary), indent=1))
     print(f"wrote {path}")
     return summary
+
+
+def _step_profile(tb, run: dict) -> dict:
+    """``{"batch", "ms"}`` of one step of ``run``'s first group split into stages, or
+    ``{"error"}``: the profile is a diagnostic, so a failure keeps the table."""
+    g = next(g for g in run["groups"] if g.batch is not None)
+    try:
+        return {"batch": len(g.batch), "ms": tb.step_profile(g, run["cfg"])}
+    except Exception as e:  # noqa: BLE001
+        return {"error": f"{type(e).__name__}: {e}"}
 
 
 def _benchmark_row(cname: str, cfg: tr.TrialConfig, sets: list[str], mine: list[dict], n_cpu: int,

@@ -285,7 +285,8 @@ def test_benchmark_runs_both_configurations_on_the_same_trials(dataset, tmp_path
         return {"trials_per_s": 1000.0, "first_call_s": 2.0, "seconds": 0.1, "outs": outs}
 
     monkeypatch.setattr(tb, "time_groups", fake_time_groups)
-    res = st.benchmark(st.parse_args(["--benchmark", "--data", str(dataset), "--split", "all", "--batch", "6",
+    monkeypatch.setattr(tb, "step_profile", lambda group, cfg: {"step": 2.0, "collision": 1.0})
+    res = st.benchmark(st.parse_args(["--benchmark", "--profile-step", "--data", str(dataset), "--split", "all", "--batch", "6",
                                       "--batch-sweep", "4,6", "--layout-groups", "2", "--cpu-procs", "0",
                                       "--cpu-trials", "2", "--baseline-set", "hold_s=0.2", "--set", "hold_s=0.1",
                                       "--compare", "hold_s=0.15,physics.iterations=6",
@@ -303,6 +304,10 @@ def test_benchmark_runs_both_configurations_on_the_same_trials(dataset, tmp_path
     text = capsys.readouterr().out
     assert "| ratio MJX / CPU MuJoCo |" in text and "| new | baseline | compare1 | target |" in text
     assert (tmp_path / "sim_benchmark.json").is_file()
+    # the one-step profile comes right after the new trial's MJX runs, before any CPU
+    # cross-check, so a call cut off at its time limit still has it
+    assert res["step_profile_ms"]["ms"] == {"step": 2.0, "collision": 1.0}
+    assert text.index("one step of") < text.index("CPU MuJoCo")
 
 
 def test_trial_overrides_go_through_the_shared_parser_and_fail_in_one_line(tmp_path, capsys):
