@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtog.models.crf import CRFParams, _offsets, bilateral_filter, bilateral_weights, dense_crf
+from jaxtog.models.crf import CRFParams, bilateral_filter, bilateral_weights, dense_crf
 
 
 def _brute_mean_field(unary, image, p: CRFParams):
@@ -44,6 +44,11 @@ def test_matches_brute_force_when_window_covers_image(labels):
     ours = np.asarray(dense_crf(unary[None], image[None], p))[0]
     ref = _brute_mean_field(unary, image, p)
     np.testing.assert_allclose(ours, ref, atol=1e-4)
+
+
+def _offsets(radius: int, dilation: int) -> list[tuple[int, int]]:
+    return [(dy * dilation, dx * dilation)
+            for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)]
 
 
 def _bilateral_weights_loop(image: jnp.ndarray, sxy: float, srgb: float, radius: int,

@@ -80,11 +80,6 @@ def gaussian_filter(x: jnp.ndarray, sigma: float) -> jnp.ndarray:
     return _conv1d(_conv1d(x, k, 1), k, 2)
 
 
-def _offsets(radius: int, dilation: int) -> list[tuple[int, int]]:
-    return [(dy * dilation, dx * dilation)
-            for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)]
-
-
 def bilateral_weights(image: jnp.ndarray, sxy: float, srgb: float, radius: int,
                       dilation: int = 1) -> jnp.ndarray:
     """Windowed bilateral kernel of each image.
