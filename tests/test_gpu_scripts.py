@@ -4,6 +4,7 @@ A device call that runs past its limit returns only what reached the terminal. P
 a plain ``grep`` block-buffers the output, so on 2026-12-24 a 540 s benchmark came back
 with no line at all. Every grep that filters a pipe must flush each line.
 """
+import json
 import re
 import subprocess
 import sys
@@ -37,7 +38,7 @@ def test_xla_flags_summary_prints_skipped_and_failed_rows(tmp_path):
     summary = text.split("<<'PY'\n", 1)[1].split("\nPY\n", 1)[0]
     ok = {"variants": [{"images_per_s": 300.0, "step": {"median_ms": 110.0, "p10_ms": 109.0, "p90_ms": 111.0},
                         "compile_s": 27.0}], "xla_flags": ""}
-    (tmp_path / "xla_1_default.json").write_text(__import__("json").dumps(ok))
+    (tmp_path / "xla_1_default.json").write_text(json.dumps(ok))
     (tmp_path / "xla_2_lhs.json").write_text('{"variants": [{"skipped": "needs ~190 s"}], "xla_flags": "--x"}')
     (tmp_path / "xla_3_dead.json").write_text('{"variants": [], "xla_flags": "--y"}')
     out = subprocess.run([sys.executable, "-", str(tmp_path)], input=summary, text=True,
