@@ -21,6 +21,7 @@ The trial runner batches :data:`BATCHED_FIELDS` of the variants over the vmap ax
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Sequence
 
@@ -314,13 +315,19 @@ def world_index(model: mujoco.MjModel, layout: SlotLayout) -> WorldIndex:
         gripper_dof=tuple(int(model.jnt_dofadr[j]) for j in grip_j))
 
 
+@functools.lru_cache(maxsize=None)
+def _physics_field_names() -> tuple[str, ...]:
+    """Names of the MuJoCo model attributes that MJX's physics reads (computed once: the
+    same for every model of this mujoco version; which are numeric arrays is checked per model)."""
+    mjx_names = _mjx_field_names()
+    return tuple(n for n in dir(mujoco.MjModel)
+                 if not n.startswith("_") and n not in _NOT_MJX_PHYSICS and n in mjx_names)
+
+
 def _physics_fields(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     """Numeric model arrays that MJX's physics reads."""
     out = {}
-    mjx_names = _mjx_field_names()
-    for name in dir(model):
-        if name.startswith("_") or name in _NOT_MJX_PHYSICS or name not in mjx_names:
-            continue
+    for name in _physics_field_names():
         try:
             v = getattr(model, name)
         except Exception:  # noqa: BLE001 -- some attributes are not readable arrays
@@ -338,16 +345,18 @@ def stack_variants(variants: Sequence[Variant]) -> dict[str, np.ndarray]:
     """
     if not variants:
         raise ValueError("no variants to stack")
-    ref = _physics_fields(variants[0].model)
-    for v in variants[1:]:
-        other = _physics_fields(v.model)
-        for name, a in ref.items():
-            if name in BATCHED_FIELDS:
-                continue
-            b = other.get(name)
-            if b is None or a.shape != b.shape or not np.array_equal(a, b):
-                raise ValueError(f"model field {name!r} differs between trial variants but is not "
-                                 "batched; add it to sim.trial_world.BATCHED_FIELDS")
+    fields = [_physics_fields(v.model) for v in variants]
+    for name, a in fields[0].items():
+        if name in BATCHED_FIELDS:
+            continue
+        # one stacked comparison per field (not one per field and variant: thousands of
+        # variants made the pairwise check most of a large benchmark's build time);
+        # elementwise ==, as np.array_equal, so NaN differs and -0.0 equals 0.0
+        others = [f.get(name) for f in fields[1:]]
+        if any(b is None or b.shape != a.shape for b in others) or (
+                others and not (np.stack(others) == a).all()):
+            raise ValueError(f"model field {name!r} differs between trial variants but is not "
+                             "batched; add it to sim.trial_world.BATCHED_FIELDS")
     real = float_dtype()
     return {f: np.stack([np.asarray(getattr(v.model, f)) for v in variants]).astype(
         real if getattr(variants[0].model, f).dtype.kind == "f" else getattr(variants[0].model, f).dtype)

@@ -129,6 +129,8 @@ def test_batched_fields_cover_every_difference(trials):
     try:
         with pytest.raises(ValueError, match="geom_condim"):
             tw.stack_variants([a, b])
+        with pytest.raises(ValueError, match="geom_condim"):     # found past the second variant too
+            tw.stack_variants([a, a, b, a])
     finally:
         b.model.geom_condim[0] -= 1
 
