@@ -293,6 +293,13 @@ class TrialRecord:
     skipped: str = ""
 
 
+def _five(grasp) -> np.ndarray:
+    """``[5]`` float64 of an image grasp; NaN (an invalid grasp, with its reason) if it has
+    fewer than 5 numbers or is None."""
+    g = np.asarray(grasp, np.float64).reshape(-1)[:5]
+    return g if len(g) == 5 else np.full(5, np.nan)
+
+
 class TrialBuilder:
     """Requests -> variants + :class:`TrialBatch`, caching scenes and compiled worlds."""
 
@@ -301,8 +308,8 @@ class TrialBuilder:
         self.options = options
         self._scenes: dict[Path, Any] = {}
         self._objects: dict[Path, dict[int, tw.TrialObject]] = {}
-        self._bottom: dict[tuple[Path, int], float] = {}
         self._depth: dict[Path, np.ndarray] = {}
+        self._worlds: dict[tuple[ImageRecord, int], tuple[list[tw.TrialObject], str]] = {}
 
     def scene(self, img: ImageRecord):
         p = img.path("scene", "json")
@@ -330,15 +337,40 @@ class TrialBuilder:
         return self._depth[p]
 
     def world_grasp(self, req: TrialRequest) -> gp.WorldGrasp:
-        if req.world is not None:
-            return req.world
-        cam = self.scene(req.image).camera
-        if cam is None:
-            raise DatasetError(f"{req.image.path('scene', 'json')}: no 'camera' for this view")
-        return gp.image_grasp_to_world(req.grasp, self.depth(req.image), cam.K, cam.world_T_cam,
-                                       table_z=TABLE_Z)
+        """The request's world grasp (:meth:`world_grasps` of one)."""
+        return self.world_grasps([req])[0]
+
+    def world_grasps(self, requests: Sequence[TrialRequest]) -> list[gp.WorldGrasp]:
+        """World grasps of the requests: their own ``world``, else their image grasps
+        mapped through their view's depth (:func:`sim.grasp_pose.image_grasps_to_world`),
+        one vectorised call per view -- per grasp it was most of a large build's time."""
+        out: list[gp.WorldGrasp | None] = [r.world for r in requests]
+        by_view: dict[Path, list[int]] = {}
+        for n, r in enumerate(requests):
+            if r.world is None:
+                by_view.setdefault(r.image.path("scene", "json"), []).append(n)
+        for where, idx in by_view.items():
+            img = requests[idx[0]].image
+            cam = self.scene(img).camera
+            if cam is None:
+                raise DatasetError(f"{where}: no 'camera' for this view")
+            grasps = np.stack([_five(requests[n].grasp) for n in idx])
+            for n, wg in zip(idx, gp.image_grasps_to_world(grasps, self.depth(img), cam.K, cam.world_T_cam,
+                                                            table_z=TABLE_Z)):
+                out[n] = wg
+        return out
 
     def _world_objects(self, req: TrialRequest) -> tuple[list[tw.TrialObject], str]:
+        """The objects of the request's trial world (target first, then its nearest
+        ``options.clutter`` neighbours) or a reason to skip it; cached per (view, target):
+        a benchmark asks for the same ones thousands of times."""
+        key = (req.image, req.target)
+        if key not in self._worlds:
+            self._worlds[key] = self._find_world_objects(req)
+        objs, why = self._worlds[key]
+        return list(objs), why
+
+    def _find_world_objects(self, req: TrialRequest) -> tuple[list[tw.TrialObject], str]:
         objs = self.objects(req.image)
         if req.target not in objs:
             return [], f"instance {req.target} is not in the scene"
@@ -346,10 +378,7 @@ class TrialBuilder:
         others = sorted((o for i, o in objs.items() if i != req.target),
                         key=lambda o: float(np.linalg.norm(np.subtract(o.pos[:2], target.pos[:2]))))
         world = [target] + others[:self.options.clutter]
-        key = (req.image.path("scene", "json"), req.target)
-        if key not in self._bottom:
-            self._bottom[key] = object_bottom_z(target)
-        if self._bottom[key] > TABLE_Z + SUPPORTED_TOL and len(world) < len(objs):
+        if object_bottom_z(target) > TABLE_Z + SUPPORTED_TOL and len(world) < len(objs):
             return [], "target rests on another object (raise --clutter)"
         return world, ""
 
@@ -358,16 +387,22 @@ class TrialBuilder:
         ``max_groups`` layouts (:func:`bucket_layouts`), so a knife's world is not padded
         to a bowl's twelve boxes. ``max_groups = 1``: one layout for all (:meth:`build`).
         Requests that will be skipped join the first group (they only keep their reason)."""
+        if max_groups <= 1:
+            variants, batch, records, layout = self.build(requests)
+            return [TrialGroup(layout, list(range(len(requests))), variants, batch, records)]
         floor = dataclasses.replace(self.options.layout, boxes=0, capsules=0, spheres=0)
-        need = []
+        need, layout_of = [], {}
         for req in requests:
-            objs, why = self._world_objects(req)
-            need.append(None if why else _needed_layout(objs, floor, 1 + self.options.clutter))
+            key = (req.image, req.target)       # one world per (view, target): its layout once
+            if key not in layout_of:
+                objs, why = self._world_objects(req)
+                layout_of[key] = None if why else _needed_layout(objs, floor, 1 + self.options.clutter)
+            need.append(layout_of[key])
         counts: dict[tw.SlotLayout, int] = {}
         for n in need:
             if n is not None:
                 counts[n] = counts.get(n, 0) + 1
-        if max_groups <= 1 or not counts:
+        if not counts:
             variants, batch, records, layout = self.build(requests)
             return [TrialGroup(layout, list(range(len(requests))), variants, batch, records)]
         bucket = bucket_layouts(counts, max_groups)
@@ -390,6 +425,7 @@ class TrialBuilder:
         records: list[TrialRecord] = []
         worlds: dict[tuple, list[tw.TrialObject]] = {}
         slot: dict[tuple, int] = {}
+        placed: list[tuple[TrialRecord, list[tw.TrialObject]]] = []
         for req in requests:
             rec = TrialRecord(req)
             objs, why = self._world_objects(req)
@@ -397,16 +433,19 @@ class TrialBuilder:
             if why:
                 rec.skipped = why
             else:
-                rec.world = self.world_grasp(req)
-                why = world_grasp_fault(rec.world) if rec.world.valid else rec.world.reason
-                if why:
-                    rec.skipped = why
-                else:
-                    key = (str(req.image.path("scene", "json")), tuple(o.name for o in objs))
-                    if key not in worlds:
-                        worlds[key], slot[key] = objs, len(slot)
-                    rec.variant = slot[key]
+                placed.append((rec, objs))
             records.append(rec)
+        # in request order, as before: the variants' numbering does not depend on the batching
+        for (rec, objs), world in zip(placed, self.world_grasps([r.request for r, _ in placed])):
+            rec.world = world
+            why = world_grasp_fault(world) if world.valid else world.reason
+            if why:
+                rec.skipped = why
+            else:
+                key = (rec.request.image, tuple(o.name for o in objs))
+                if key not in worlds:
+                    worlds[key], slot[key] = objs, len(slot)
+                rec.variant = slot[key]
         all_objs = [o for objs in worlds.values() for o in objs]
         layout = _needed_layout(all_objs, layout or self.options.layout, 1 + self.options.clutter)
         cfg = dataclasses.replace(self.cfg, layout=layout)

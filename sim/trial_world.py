@@ -345,22 +345,33 @@ def stack_variants(variants: Sequence[Variant]) -> dict[str, np.ndarray]:
     """
     if not variants:
         raise ValueError("no variants to stack")
-    fields = [_physics_fields(v.model) for v in variants]
-    for name, a in fields[0].items():
-        if name in BATCHED_FIELDS:
-            continue
-        # one stacked comparison per field (not one per field and variant: thousands of
-        # variants made the pairwise check most of a large benchmark's build time);
-        # elementwise ==, as np.array_equal, so NaN differs and -0.0 equals 0.0
-        others = [f.get(name) for f in fields[1:]]
-        if any(b is None or b.shape != a.shape for b in others) or (
-                others and not (np.stack(others) == a).all()):
-            raise ValueError(f"model field {name!r} differs between trial variants but is not "
-                             "batched; add it to sim.trial_world.BATCHED_FIELDS")
+    ref = _physics_fields(variants[0].model)
+    names = [n for n in ref if n not in BATCHED_FIELDS]
+    # Each variant's unbatched fields of one dtype as one row, compared with the first
+    # variant's in one call: a check per field and variant was most of a large benchmark's
+    # build time (1,700 variants x 240 fields). Elementwise ==, as before: NaN differs.
+    groups = {}
+    for n in names:
+        groups.setdefault(ref[n].dtype, []).append(n)
+    ref_rows = {dt: _row(ref, group) for dt, group in groups.items()}
+    for v in variants[1:]:
+        for dt, group in groups.items():
+            vals = {n: getattr(v.model, n, None) for n in group}
+            bad = next((n for n in group if not isinstance(vals[n], np.ndarray)
+                        or vals[n].shape != ref[n].shape or vals[n].dtype != dt), None)
+            if bad is None and not np.array_equal(_row(vals, group), ref_rows[dt]):
+                bad = next(n for n in group if not np.array_equal(vals[n], ref[n]))
+            if bad is not None:
+                raise ValueError(f"model field {bad!r} differs between trial variants but is not "
+                                 "batched; add it to sim.trial_world.BATCHED_FIELDS")
     real = float_dtype()
     return {f: np.stack([np.asarray(getattr(v.model, f)) for v in variants]).astype(
         real if getattr(variants[0].model, f).dtype.kind == "f" else getattr(variants[0].model, f).dtype)
         for f in BATCHED_FIELDS}
+
+
+def _row(fields: dict[str, np.ndarray], names: list[str]) -> np.ndarray:
+    return np.concatenate([fields[n].reshape(-1) for n in names])
 
 
 # MJX reads ``geom_rbound`` of primitive geoms only to cull candidate pairs (the

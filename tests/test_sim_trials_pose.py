@@ -74,6 +74,41 @@ def test_no_depth_is_invalid_not_a_crash():
     assert not gp.image_grasp_to_world([np.nan, 60, 30, 10, 0.2], _depth(K, T), K, T).valid
 
 
+def _same(a: gp.WorldGrasp, b: gp.WorldGrasp) -> bool:
+    return (a.valid == b.valid and a.reason == b.reason and np.array_equal(a.pos, b.pos, equal_nan=True)
+            and all(x == y or (x != x and y != y) for x, y in
+                    [(a.angle, b.angle), (a.opening, b.opening), (a.jaw, b.jaw)]))
+
+
+def test_many_grasps_at_once_equal_one_at_a_time():
+    """The vectorised conversion gives each row exactly what that row alone gives, with
+    rows of every outcome mixed: partly and wholly off the image, over no depth, NaN."""
+    K, T = _camera(40.0, 30.0)
+    depth = _depth(K, T)
+    depth[:, :20] = 0.0                                   # a strip without readings
+    rng = np.random.default_rng(0)
+    good = np.stack([gp.world_grasp_to_image(np.array([x, y, BOX_TOP]), a, 0.06, 0.02, K, T)
+                     for x, y, a in rng.uniform([-0.02, -0.015, -1.5], [0.02, 0.015, 1.5], (40, 3))])
+    odd = np.array([[-50, -50, 20, 10, 0.3],      # off the image
+                    [3, 60, 30, 10, 0.0],         # over the strip without depth
+                    [5, 5, 40, 20, 1.0],          # partly off the image
+                    [np.nan, 60, 30, 10, 0.2],
+                    [80, 60, 0, 0, 0.0],          # zero size: one pixel read 77 times
+                    [80, 60, 30, 10, np.inf]])
+    rows = np.concatenate([good[:20], odd, good[20:]])
+    many = gp.image_grasps_to_world(rows, depth, K, T, table_z=0.0)
+    one = [gp.image_grasp_to_world(g, depth, K, T, table_z=0.0) for g in rows]
+    assert len(many) == len(rows)
+    assert all(_same(a, b) for a, b in zip(many, one))
+    assert [w.valid for w in many[20:26]] == [False, False, True, False, True, False]
+    assert "depth" in many[21].reason and "finite" in many[23].reason and "finite" in many[25].reason
+    # reading the right pixels: the heights land on the box top, not the table
+    assert all(abs(w.pos[2] - BOX_TOP) < 1e-3 for w in many[:20])
+    with pytest.raises(ValueError, match=r"\[N, 5\]"):
+        gp.image_grasps_to_world(np.zeros((3, 4)), depth, K, T)
+    assert not gp.image_grasp_to_world([1.0, 2.0], depth, K, T).valid      # too few numbers
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """One rendered scene (3 objects, top and oblique views) from sim.make_dataset."""
@@ -108,6 +143,16 @@ def test_labels_of_a_generated_scene_map_back_to_their_3d_grasps(dataset):
         errs.append(np.hypot(*(wg.pos[:2] - c[:2])))
         reqs.append(req)
     assert np.median(errs) < 0.003
+    # the builder converts a view's requests in one call: the same as one at a time,
+    # also with both views interleaved and a too-short grasp among them
+    other = [i for i in td.discover_images(dataset) if i.stem.endswith("_oblique")][0]
+    g2, m2 = td.read_labels(other)
+    mixed = [x for pair in zip(reqs[:6], [td.TrialRequest(other, int(m["instance_id"]), g)
+                                          for g, m in zip(g2[:6], m2[:6])]) for x in pair]
+    mixed.append(td.TrialRequest(imgs[0], reqs[0].target, np.array([1.0, 2.0])))
+    fresh = td.TrialBuilder(tr.default_config())
+    assert all(_same(a, b) for a, b in zip(fresh.world_grasps(mixed), [fresh.world_grasp(r) for r in mixed]))
+    assert not fresh.world_grasps(mixed)[-1].valid
     variants, batch, records, layout = builder.build(reqs)
     ran = [r for r in records if not r.skipped]
     assert batch is not None and len(batch) == len(ran) >= 1
