@@ -46,6 +46,8 @@ The sub-models are injected (any callables with the contracts below), so tests c
 fakes; :meth:`OSTOG.from_workdirs` builds the trained ones (:mod:`jaxtog.ostog_models`):
 
 * ``segment(image) -> {"boxes" [D, 4], "scores" [D], "masks" [D, H, W] bool, "num_valid"}``
+  (or ``"masks_packed" [D, H, ceil(W / 8)] uint8``, ``np.packbits`` along W: only the kept
+  segments are unpacked)
 * ``embed(segments [N, S, S, 3] uint8) -> [N, E]`` (and ``embed_reference``, default
   ``embed``, for the database side)
 * ``detect_grasps(image) -> {"grasps" [D, 5], "scores" [D], "classes" [D], "num_valid"}``
@@ -332,7 +334,9 @@ class OSTOG:
         thresholds, so no candidate above them is lost inside the model."""
         from jaxtog.ostog_models import GraspDetectorPredictor, MatcherEmbedder, SegmenterPredictor
         emb = MatcherEmbedder.from_workdir(matcher)
-        seg = SegmenterPredictor.from_workdir(segmenter, score_threshold=kw.get("segment_threshold", SEGMENT_THRESHOLD))
+        # packed: the pipeline unpacks only the <= max_segments masks it keeps
+        seg = SegmenterPredictor.from_workdir(segmenter, score_threshold=kw.get("segment_threshold", SEGMENT_THRESHOLD),
+                                              pack_masks=True)
         grasps = GraspDetectorPredictor.from_workdir(grasp_detector,
                                                      score_threshold=kw.get("grasp_threshold", GRASP_THRESHOLD))
         return cls(seg, emb, grasps, database, extractor, embed_reference=emb.embed_references, **kw)
@@ -354,18 +358,21 @@ class OSTOG:
         t0 = time.perf_counter()
         n = int(det["num_valid"])
         scores = np.asarray(det["scores"], np.float32)[:n]
-        masks = np.asarray(det["masks"], bool)[:n]
-        if masks.shape[1:] != (h, w):
-            raise ValueError(f"segment() returned masks {masks.shape[1:]} for a {h}x{w} image")
+        packed = "masks" not in det and "masks_packed" in det
+        masks = np.asarray(det["masks_packed"], np.uint8)[:n] if packed else np.asarray(det["masks"], bool)[:n]
+        if masks.shape[1:] != ((h, (w + 7) // 8) if packed else (h, w)):
+            raise ValueError(f"segment() returned {'packed ' if packed else ''}masks {masks.shape[1:]} "
+                             f"for a {h}x{w} image")
         dropped = {"below segment threshold": int((scores < self.segment_threshold).sum())}
         keep = np.flatnonzero(scores >= self.segment_threshold)
-        empty = keep[~masks[keep].any(axis=(1, 2))]
+        empty = keep[~masks[keep].any(axis=(1, 2))]          # a packed mask is empty iff its bytes are
         dropped["empty mask"] = len(empty)
         keep = np.setdiff1d(keep, empty)
         keep = keep[np.argsort(-scores[keep], kind="stable")]
         dropped[f"over max_segments {self.max_segments}"] = max(0, len(keep) - self.max_segments)
         keep = keep[:self.max_segments]
-        segs = Segments(np.asarray(det["boxes"], np.float32)[keep].reshape(-1, 4), scores[keep], masks[keep])
+        kept = (np.unpackbits(masks[keep], axis=-1, count=w).astype(bool) if packed else masks[keep])
+        segs = Segments(np.asarray(det["boxes"], np.float32)[keep].reshape(-1, 4), scores[keep], kept)
         crops, transforms = [], []
         for m in segs.masks:
             crop, _, t = magnified_segment(image, m, self.segment_size)

@@ -5,7 +5,7 @@ training workdirs (``config.json`` + orbax checkpoints, read by :mod:`jaxtog.wor
 
 * :class:`SegmenterPredictor` -- the class-agnostic Mask R-CNN
   (:class:`jaxtog.models.mask_rcnn.MaskRCNN`): ``image [H, W, 3] uint8`` ->
-  ``boxes [D, 4]``, ``scores [D]``, ``masks [D, H, W] bool``, ``num_valid``;
+  ``boxes [D, 4]``, ``scores [D]``, ``masks [D, H, W] bool`` (or bit-packed), ``num_valid``;
 * :class:`GraspDetectorPredictor` -- the oriented grasp detector
   (:class:`jaxtog.models.grasp_rcnn.GraspRCNN`): ``image`` -> ``boxes [D, 4]``,
   ``scores [D]``, ``classes [D]`` (1..12 angle bins, 0 padding), ``grasps [D, 5]``,
@@ -54,6 +54,7 @@ class _Detector:
 
     def __init__(self, model: Any, variables: Mapping[str, Any]):
         self.model, self.config = model, model.config
+        self._map_kw: dict[str, Any] = {}
         self.variables = jax.device_put(variables, jax.local_devices()[0])
         self.image_size = tuple(int(v) for v in self.config.image_size)
         self._detect = jax.jit(lambda v, x: model.apply(v, x, method=type(model).detect))
@@ -66,16 +67,17 @@ class _Detector:
         raise NotImplementedError
 
     @classmethod
-    def from_workdir(cls, workdir: str | Path, step: int | None = None, score_threshold: float | None = None):
+    def from_workdir(cls, workdir: str | Path, step: int | None = None, score_threshold: float | None = None,
+                     **kw):
         """Config + checkpoint ``step`` (default latest) of a workdir; ``score_threshold``
         replaces the config's ``detection_score_threshold`` (the model's own cut, inside
-        ``detect``)."""
+        ``detect``); ``kw`` go to the constructor."""
         model_cls, config_cls = cls.model_classes()
         config = model_config_from(read_config(workdir), str(Path(workdir) / "config.json"), config_cls)
         if score_threshold is not None:
             config = config.replace(detection_score_threshold=float(score_threshold))
         variables, step = restore_variables(workdir, step)
-        pred = cls(model_cls(config), variables)
+        pred = cls(model_cls(config), variables, **kw)
         pred.workdir, pred.step = Path(workdir), step
         return pred
 
@@ -84,16 +86,17 @@ class _Detector:
         h, w = image.shape[:2]
         fitted, scale = letterbox(image, self.image_size)
         det = self._detect(self.variables, fitted[None])
-        out = self._map(det, jnp.asarray([scale], jnp.float32), height=int(h), width=int(w))
+        out = self._map(det, jnp.asarray([scale], jnp.float32), height=int(h), width=int(w), **self._map_kw)
         out = {k: np.asarray(v)[0] for k, v in jax.device_get(out).items()}
         out["num_valid"] = int(out["num_valid"])
         return out
 
 
-@partial(jax.jit, static_argnames=("height", "width"))
-def _map_segments(det, scale, height: int, width: int):
-    out = map_detections({k: det[k] for k in ("boxes", "scores", "masks", "num_valid")}, scale, height, width)
-    return {k: out[k] for k in ("boxes", "scores", "masks", "num_valid")}
+@partial(jax.jit, static_argnames=("height", "width", "pack"))
+def _map_segments(det, scale, height: int, width: int, pack: bool = False):
+    out = map_detections({k: det[k] for k in ("boxes", "scores", "masks", "num_valid")}, scale, height, width,
+                         pack=pack)
+    return {k: out[k] for k in ("boxes", "scores", "masks_packed" if pack else "masks", "num_valid")}
 
 
 @partial(jax.jit, static_argnames=("height", "width"))
@@ -114,9 +117,19 @@ class SegmenterPredictor(_Detector):
     ``__call__(image [H, W, 3] uint8)`` -> numpy ``boxes [D, 4]``, ``scores [D]``,
     ``masks [D, H, W] bool`` (box-frame probabilities pasted and thresholded at 0.5),
     ``num_valid`` int; sorted by score, slots past ``num_valid`` zero.
+
+    ``pack_masks=True``: ``masks_packed [D, H, ceil(W / 8)] uint8`` (``np.packbits`` along
+    W) instead of ``masks``: the same bits, 8x fewer bytes to copy to the host (all D = 100
+    slots of a 640x480 image are 31 MB as bool), for a caller that unpacks only the masks it
+    keeps (:class:`jaxtog.ostog.OSTOG` does).
     """
 
     _map = staticmethod(_map_segments)
+
+    def __init__(self, model: Any, variables: Mapping[str, Any], pack_masks: bool = False):
+        super().__init__(model, variables)
+        self.pack_masks = bool(pack_masks)
+        self._map_kw = {"pack": self.pack_masks}
 
     @staticmethod
     def model_classes():

@@ -297,6 +297,45 @@ def test_segments_are_embedded_in_one_padded_call_and_threshold_drops(database):
                                    "select", "total"}
 
 
+class PackedSegmenter(FakeSegmenter):
+    """FakeSegmenter's answer with its masks bit-packed along W (SegmenterPredictor(pack_masks=True))."""
+
+    def __call__(self, image):
+        out = super().__call__(image)
+        out["masks_packed"] = np.packbits(out.pop("masks"), axis=-1)
+        return out
+
+
+def test_bit_packed_segments_give_the_same_scene_and_answer(database):
+    img, masks, parts = _scene()
+    # an empty mask above the threshold too: it must be dropped from the packed bytes alone
+    ms, sc = [masks[1], np.zeros_like(masks[0]), masks[0], parts[0]["pound"]], [0.97, 0.96, 0.95, 0.4]
+    hc = _centre(parts[0]["grasp"])
+    answers = []
+    for seg in (FakeSegmenter(ms, sc), PackedSegmenter(ms, sc)):
+        ostog = OSTOG(seg, CountingEmbed(), FakeGrasps([(*hc, 20, 8, 0.0)], [0.8]), database,
+                      transfer=GeometricTransfer())
+        scene = ostog.analyse(img)
+        answers.append((scene, ostog.reason(scene, "hammer", "hammering")))
+    (a, ra), (b, rb) = answers
+    assert b.dropped == a.dropped and a.dropped["empty mask"] == 1
+    np.testing.assert_array_equal(b.segments.masks, a.segments.masks)
+    assert b.segments.masks.dtype == bool and b.segments.masks.shape[1:] == img.shape[:2]
+    np.testing.assert_array_equal(b.crops, a.crops)
+    assert rb.status == ra.status == "ok"
+    np.testing.assert_array_equal(rb.grasp, ra.grasp)
+    np.testing.assert_array_equal(rb.task_region, ra.task_region)
+
+    class Narrow(PackedSegmenter):                  # packed for another width: a clear error
+        def __call__(self, image):
+            out = super().__call__(image)
+            out["masks_packed"] = out["masks_packed"][..., :-1]
+            return out
+    with pytest.raises(ValueError, match="packed masks"):
+        OSTOG(Narrow(ms, sc), CountingEmbed(), FakeGrasps([], []), database,
+              transfer=GeometricTransfer()).analyse(img)
+
+
 def test_no_segment_no_match_and_no_grasp_are_outcomes(database):
     img, masks, parts = _scene()
     empty = OSTOG(FakeSegmenter([], []), fake_embed, FakeGrasps([], []), database, transfer=GeometricTransfer())

@@ -101,6 +101,19 @@ def test_predictors_map_model_frame_outputs_to_a_half_size_input():
         seg(image.astype(np.float32))
 
 
+def test_packed_segment_masks_are_the_same_bits():
+    cfg = tiny_mask_rcnn_config()
+    image = np.zeros((64, 77, 3), np.uint8)                  # W not a multiple of 8
+    variables = {"params": {"bias": jnp.zeros(())}}
+    plain = SegmenterPredictor(StubSegmenter(cfg), variables)(image)
+    packed = SegmenterPredictor(StubSegmenter(cfg), variables, pack_masks=True)(image)
+    assert "masks" not in packed and packed["masks_packed"].shape == (cfg.max_detections, 64, 10)
+    np.testing.assert_array_equal(np.unpackbits(packed["masks_packed"], axis=-1, count=77).astype(bool),
+                                  plain["masks"])
+    assert plain["masks"][0].any()
+    np.testing.assert_array_equal(packed["scores"], plain["scores"])
+
+
 def test_config_section_errors_name_the_file_and_field():
     with pytest.raises(ValueError, match=r"cfg.json: unknown model settings \['bogus'\]; GraspRCNNConfig has"):
         model_config_from({"model": {"bogus": 1}}, "cfg.json", GraspRCNNConfig)
