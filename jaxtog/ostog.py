@@ -58,8 +58,11 @@ fakes; :meth:`OSTOG.from_workdirs` builds the trained ones (:mod:`jaxtog.ostog_m
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
 import hashlib
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -371,11 +374,12 @@ class OSTOG:
         keep = keep[np.argsort(-scores[keep], kind="stable")]
         dropped[f"over max_segments {self.max_segments}"] = max(0, len(keep) - self.max_segments)
         keep = keep[:self.max_segments]
-        kept = (np.unpackbits(masks[keep], axis=-1, count=w).astype(bool) if packed else masks[keep])
+        # unpackbits gives 0/1 bytes: viewed as bool, not copied (astype was 7x the unpacking)
+        kept = (np.unpackbits(masks[keep], axis=-1, count=w).view(bool) if packed else masks[keep])
         segs = Segments(np.asarray(det["boxes"], np.float32)[keep].reshape(-1, 4), scores[keep], kept)
+        cut = _magnify_pool().map(lambda m: magnified_segment(image, m, self.segment_size), segs.masks)
         crops, transforms = [], []
-        for m in segs.masks:
-            crop, _, t = magnified_segment(image, m, self.segment_size)
+        for crop, _, t in cut:
             crops.append(crop)
             transforms.append(t)
         s = self.segment_size
@@ -548,6 +552,14 @@ def check_question(db: Database, object_name: str, task_name: str) -> None:
         have = ", ".join(db.objects[object_name].affordances) or "none"
         raise ValueError(f"{src}task {task_name!r} needs affordance {c.affordance!r}, which object "
                          f"{object_name!r} lacks (it has: {have})")
+
+
+@functools.lru_cache(maxsize=1)
+def _magnify_pool() -> concurrent.futures.ThreadPoolExecutor:
+    """Threads for the segments' crops: OpenCV releases the GIL, so the <= max_segments
+    crops of a scene are cut side by side (one pool per process, made when first needed)."""
+    return concurrent.futures.ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1),
+                                                 thread_name_prefix="ostog-magnify")
 
 
 def _timed(fn: Callable, *args) -> tuple[Any, float]:
