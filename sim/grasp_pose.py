@@ -116,13 +116,6 @@ def surface_heights(g: np.ndarray, depth: np.ndarray, K: np.ndarray, world_T_cam
     return heights
 
 
-def surface_height(g: np.ndarray, depth: np.ndarray, K: np.ndarray, world_T_cam: np.ndarray,
-                   percentile: float = 90.0) -> float:
-    """Height (world z) of the top of what lies inside the rectangle ``[5]``; NaN without readings."""
-    return float(surface_heights(np.asarray(g, np.float64).reshape(1, -1)[:, :5], depth, K, world_T_cam,
-                                 percentile)[0])
-
-
 _NOT_FINITE = "grasp is not 5 finite numbers"
 
 
