@@ -130,6 +130,8 @@ def test_loss_falls_on_one_batch(tmp_path):
     # workers=0: nothing is copied out of a slot; the host blocks on the device between steps
     assert all(r["data_copy_fraction"] == 0 and 0 <= r["device_wait_fraction"] <= 1 for r in rows)
     assert sum(r["device_wait_fraction"] for r in rows[1:]) > 0
+    # the first row carries the start-up (compile + first batch), and only the first
+    assert 0 < rows[0]["first_step_s"] == res.first_step_s and not any("first_step_s" in r for r in rows[1:])
     # the non-trainable collection is carried unchanged
     np.testing.assert_array_equal(res.state.extra["frozen_stats"]["mean"], 110.0)
 
@@ -163,6 +165,9 @@ def test_save_kill_resume_matches_an_uninterrupted_run(tmp_path, uninterrupted, 
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     steps = [r["step"] for r in loop.read_metrics(wd)]
     assert steps == [2, 4, 6]                    # step 6 logged once, by the resumed run
+    # each run's first row holds its own start-up: the killed run's (step 2) and the resumed one's (6)
+    assert [("first_step_s" in r) for r in loop.read_metrics(wd)] == [True, False, True]
+    assert res.first_step_s > 0
     again = run(wd, 6)                           # nothing left to do
     assert again.step == 6
 

@@ -28,7 +28,10 @@ terms and metrics, ``images_per_s``, and three shares of its wall time:
 ``data_wait_fraction`` (in the prefetcher's ``next``: waiting for workers plus copying the
 batch out of its shared-memory slot), ``data_copy_fraction`` (that copy alone) and
 ``device_wait_fraction`` (blocked reading step metrics, i.e. the device was the slower
-side). Input only costs the device when ``device_wait_fraction`` is near 0.
+side). Input only costs the device when ``device_wait_fraction`` is near 0. The run's first
+row also holds ``first_step_s``: seconds from the loop's start (where ``max_train_seconds``
+starts counting) to its first step done: the compile, or a cached program's load, plus the
+first batch (also ``TrainResult.first_step_s``), the share of the budget that trained nothing.
 
 Config sections read here (plain dicts): ``train`` (steps, batch_size, seed, log_every,
 checkpoint_every, keep_checkpoints, workers, prefetch, max_train_seconds, decode_cache) and ``optim``
@@ -318,6 +321,7 @@ class TrainResult:
     last_metrics: dict[str, float]
     skipped: dict[str, int]
     images_per_s: float
+    first_step_s: float | None = None   # the loop's start to its first step done (compile included)
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -393,6 +397,8 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
     window: dict[str, list[float]] = {}
     status, last, rate = "done", {}, 0.0
     pending: tuple[int, dict] | None = None       # the previous step's metrics, on device
+    first_step_s: float | None = None
+    logged_first = False
     t_window, n_window, t_start, data_wait = time.perf_counter(), 0, time.perf_counter(), 0.0
     copy_mark = 0.0
     device_wait = [0.0]      # seconds blocked in check(): the device was the slower side
@@ -425,6 +431,14 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
                     break
                 merge_skips(skipped, skips)
                 state, metrics = step_fn(state, shard_batch(input_fn(batch), mesh))
+                if first_step_s is None:
+                    # One wait, at this run's first step: its compile (or a cached program's load)
+                    # plus the first batch, the part of a time budget that is not training.
+                    jax.block_until_ready(metrics)
+                    first_step_s = time.perf_counter() - t_start
+                    if lead:
+                        print(f"first step (step {k + 1}) ready after {first_step_s:.1f} s "
+                              "(compile + first batch)", flush=True)
                 if pending is not None:     # read step k-1 while step k runs
                     m = check(*pending)
                     _accumulate(window, m)
@@ -445,6 +459,8 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
                         # and blocked reading step metrics (device_wait: the device was busy).
                         # A data_wait with device_wait well above 0 cost the device nothing.
                         span = max(now - t_window, 1e-9)
+                        if not logged_first:    # the run's first row carries its start-up time
+                            row["first_step_s"], logged_first = first_step_s, True
                         row.update(images_per_s=rate, data_wait_fraction=data_wait / span,
                                    data_copy_fraction=(batches.copy_s - copy_mark) / span,
                                    device_wait_fraction=device_wait[0] / span, skipped=dict(skipped))
@@ -477,7 +493,7 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
     if lead and skipped:
         print("data: " + ", ".join(f"{n} x {r}" for r, n in sorted(skipped.items())))
     return TrainResult(state=state, step=int(jax.device_get(state.step)), status=status,
-                       last_metrics=last, skipped=skipped, images_per_s=rate)
+                       last_metrics=last, skipped=skipped, images_per_s=rate, first_step_s=first_step_s)
 
 
 def _accumulate(window: dict[str, list[float]], m: Mapping[str, float]) -> None:

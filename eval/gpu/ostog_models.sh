@@ -38,8 +38,10 @@ import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 if rows:
     f, l = rows[0], rows[-1]
+    starts = [r["first_step_s"] for r in rows if "first_step_s" in r]     # one per run (resumes add one)
     print(f"  trained {l['step']} steps: loss {f['loss']:.3f} (step {f['step']}) -> {l['loss']:.3f}; "
-          f"{l['images_per_s']:.0f} images/s at the end")
+          f"{l['images_per_s']:.0f} images/s at the end; first step (compile + first batch) after "
+          + (", ".join(f"{s:.0f} s" for s in starts) or "(not logged)"))
 EOF
   stamp "$FAMILY trained ($S s budget)"
   python -m eval.$FAMILY --workdir "$WD" --max-images "$NEVAL" --out "$OUT" 2>&1 | quiet | tail -6
