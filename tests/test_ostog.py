@@ -336,6 +336,15 @@ def test_bit_packed_segments_give_the_same_scene_and_answer(database):
               transfer=GeometricTransfer()).analyse(img)
 
 
+def test_magnify_bench_times_both_contracts(database):
+    """eval/bench_ostog_magnify.py on the test scene: bool and packed give the same crops
+    (it checks) and every setting is timed."""
+    from eval import bench_ostog_magnify as bm
+    img, masks, _ = _scene()
+    res = bm.measure(img, masks, database, repeats=1, rounds=1)
+    assert set(res) == {"bool", "packed", "1 thread", "pool"} and all(v[0] > 0 for v in res.values())
+
+
 def test_no_segment_no_match_and_no_grasp_are_outcomes(database):
     img, masks, parts = _scene()
     empty = OSTOG(FakeSegmenter([], []), fake_embed, FakeGrasps([], []), database, transfer=GeometricTransfer())

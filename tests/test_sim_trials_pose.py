@@ -161,6 +161,16 @@ def test_labels_of_a_generated_scene_map_back_to_their_3d_grasps(dataset):
     assert np.all(batch.plan[:, 3] > batch.plan[:, 2])
 
 
+def test_trial_build_bench_builds_and_dumps(dataset, tmp_path, capsys):
+    """eval/bench_trial_build.py: the benchmark's draw built, timed and dumped for a bit-compare."""
+    from eval import bench_trial_build as btb
+    out = tmp_path / "b.npz"
+    assert btb.main(["--data", str(dataset), "--split", "all", "--trials", "6", "--dump", str(out)]) == 0
+    assert "built 6 trials in 1 layout(s)" in capsys.readouterr().out
+    dumped = np.load(out)
+    assert dumped["0/plan"].shape[0] == len(dumped["0/target"]) >= 1 and "0/fields/geom_size" in dumped.files
+
+
 def _fake_rows(requests, success):
     return [{"image": r.image.key, "target": r.target, "category": f"cat{r.target}", "skipped": "",
              "success": ok, "unstable": False, "info": r.info, "world": None,
