@@ -7,9 +7,11 @@
 decay 0.05) in place of the paper's SGD, on a 5,500-step schedule (lr x 0.1 at 4,400).
 From random weights, AdamW beat SGD at equal steps on the selection set (seed 2, never the
 test set): box AP 7.8 vs 3.7 at score 0.9, 17.5 vs 11.7 at 0.05, after 1,000 steps each
-(H200, 2026-12-23, ``AB_TEST=1 bash eval/gpu/gsmr_recipe.sh ab 1000 3000 5500``). The
-README's measured figures are of this schedule stopped by time at step 3,733 (before the
-decay); the full 5,500 steps (about 8 minutes at ~370 images/s) were not yet measured.
+(H200, 2026-12-23, ``AB_TEST=1 bash eval/gpu/gsmr_recipe.sh ab 1000 3000 5500``). The full
+5,500 steps took 9.6 minutes of GPU time over two chained calls (H100, 2026-12-24, commit
+fc7f5fd, ``bash eval/gpu/gsmr_recipe.sh continue adamw 360`` then ``... 190``), compile
+included. Image-wise test set: box AP 39.0 and mask AP 45.0 at score 0.9 (28.7 and 33.7 at
+step 3,611, before the decay), 44.0 and 53.8 at 0.05; GA 69.9 %.
 
 It also turns on the four speed switches that compute the same function (fused GroupNorm,
 float32-accumulating RoIAlign backward, packed NMS, per-level proposal top-k): ``quick``
