@@ -25,8 +25,10 @@ Bad ``train`` / ``optim`` settings are a ConfigError naming the key (:func:`chec
 
 Each ``metrics.jsonl`` row (every ``log_every`` steps) holds the window's means of the loss
 terms and metrics, ``images_per_s``, and three shares of its wall time:
-``data_wait_fraction`` (in the prefetcher's ``next``: waiting for workers plus copying the
-batch out of its shared-memory slot), ``data_copy_fraction`` (that copy alone) and
+``data_wait_fraction`` (in the prefetcher's ``next``: waiting for a finished batch),
+``data_copy_fraction`` (the prefetcher's own thread copying batches out of their
+shared-memory slots, beside the training thread since 2026-12-24; before, that copy ran
+inside ``next`` and so inside ``data_wait_fraction``) and
 ``device_wait_fraction`` (blocked reading step metrics, i.e. the device was the slower
 side). Input only costs the device when ``device_wait_fraction`` is near 0. The run's first
 row also holds ``first_step_s``: seconds from the loop's start (where ``max_train_seconds``
@@ -454,8 +456,8 @@ def train(*, workdir: str | Path, config: Mapping[str, Any], init_fn: Callable[[
                         now = time.perf_counter()
                         rate = n_window / max(now - t_window, 1e-9)
                         row = {k2: float(np.mean(v)) for k2, v in window.items()}
-                        # Shares of the window's wall time: in next() (data_wait: the workers
-                        # plus the copy out of their slot, both in this thread), the copy alone,
+                        # Shares of the window's wall time: in next() (data_wait: waiting for a
+                        # finished batch), the prefetcher's copy out of its slots (its own thread),
                         # and blocked reading step metrics (device_wait: the device was busy).
                         # A data_wait with device_wait well above 0 cost the device nothing.
                         span = max(now - t_window, 1e-9)
