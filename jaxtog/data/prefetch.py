@@ -142,7 +142,6 @@ class Prefetcher:
         for p in self._procs:
             p.start()
         self._free = list(range(self.depth)) if self._shms else []
-        self._inflight = 0
         self._done: dict[int, tuple] = {}
         for _ in range(self.depth):
             self._submit_process()
