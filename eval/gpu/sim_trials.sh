@@ -15,6 +15,8 @@
 #       (--baseline-set: the 0.2 s hold) and the pair culls (--compare, batch 8192) side by
 #       side on the same trials, and a one-step profile
 #       (logs also in $OUT: sim_bench.log, trial_benchmark.log, speed/sim_benchmark.json)
+#       OLD_SIM=<tree> also runs sim.bench --workers 16 from another tree (`git archive 9a8e017`:
+#       before the scene-side levers, the same world), for a before/after on the same host
 #       CPU dry run of the flow (not a result): COMPARE_BATCH=32 bash eval/gpu/sim_trials.sh speed 20 32 2
 # Writes JSONs, pictures and logs to $OUT (or ./gpu_out).
 set -uo pipefail
@@ -43,6 +45,14 @@ elif [ "$MODE" = speed ]; then
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null; echo "$(nproc) CPUs"
   python -m sim.bench --scenes 160 --workers "$WORKERS" 2>&1 | quiet | tee "$OUT/sim_bench.log" | tail -20
   echo "[sim.bench done at $(( $(date +%s) - t0 )) s]"
+  if [ -n "${OLD_SIM:-}" ]; then
+    # the same host, the tree before the scene-side levers of 2026-12-24 (a `git archive
+    # 9a8e017`: before bf32e5d's labels and b7e8f7e's encoding; the same VERSION 2 world and
+    # bytes): the before/after of sim.bench on one machine
+    (cd "$OLD_SIM" && PYTHONPATH=/tmp/site:$PWD python -m sim.bench --scenes 160 --workers 16 2>&1 | quiet \
+        | tee "$OUT/sim_bench_old.log" | tail -8)
+    echo "[sim.bench of $OLD_SIM done at $(( $(date +%s) - t0 )) s]"
+  fi
   # baseline = the trial settings of the H100 run of 2026-12-13 (4,533 trials/s at 8192: a 0.2 s
   # hold); compare1/2 = MJX's pair cull to the 12 / 8 nearest pairs per collision function
   python -m eval.sim_trials --benchmark --data "$DATA" --batch "${COMPARE_BATCH:-8192}" --batch-sweep "$BATCHES" --layout-groups 1 \
