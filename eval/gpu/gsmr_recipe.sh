@@ -10,13 +10,15 @@
 #       both on the SELECTION set (never the test set), AP at score 0.9 and 0.05 from one
 #       prediction; with AB_TEST=1 also on the test set (the headline is the recipe the
 #       selection set picks; the other's test figure is an ablation).
-#   [SPLIT=object] bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
+#   [SPLIT=object] [EVAL=none] bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
 #       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore; on a
 #       fresh machine it renders the training set (TRAIN_SCENES, default 3000, seed 0) and the
 #       test set first and trains from scratch), then
 #       Tables I/II on the TEST set at the protocol threshold (0.9) and at 0.05, and the
 #       simulated Table III (its grasps executed in MJX), and the real-object composite AP
-#       when /tmp/UMD_i exists (eval/gpu/composite.sh).
+#       when /tmp/UMD_i exists (eval/gpu/composite.sh). EVAL=none stops after training, so
+#       a call in the middle of a chain spends its whole budget training (on 2026-12-24 the
+#       evaluations took ~110 s after the first call's training and ~320 s after the second's).
 # RECIPE is sgd or adamw. Evaluation JSONs and logs go to $OUT (or ./gpu_out).
 # A CPU dry run of the whole flow (checks this script, not a result):
 #   RECIPE_CONFIG=tiny SEL_SCENES=4 TEST_SCENES=4 TRIALS=8 bash eval/gpu/gsmr_recipe.sh ab 4 8 8
@@ -91,6 +93,8 @@ else
       $(recipe_args $R) --set train.max_train_seconds="$MAXS" --no-progress 2>&1 | quiet | tail -4
   cp $WD/metrics.jsonl "$OUT/metrics_${R}_$SPLIT.jsonl"
   stamp trained
+  # EVAL=none: a call in the middle of a chain only trains (the next call evaluates)
+  [ "${EVAL:-all}" = none ] && { echo "EVAL=none: no evaluation in this call"; exit 0; }
   evaluate $WD $TEST "test_${R}_$SPLIT"
   stamp evaluated
   [ "$SPLIT" = image ] || exit 0
