@@ -15,6 +15,7 @@
 #       (--baseline-set: the 0.2 s hold) and the pair culls (--compare, batch 8192) side by
 #       side on the same trials, and a one-step profile
 #       (logs also in $OUT: sim_bench.log, trial_benchmark.log, speed/sim_benchmark.json)
+#       SHORT=1 keeps only the culls beside the default (no baseline, sweep or profile).
 #       OLD_SIM=<tree> also runs sim.bench --workers 16 from another tree (`git archive 9a8e017`:
 #       before the scene-side levers, the same world), for a before/after on the same host
 #       CPU dry run of the flow (not a result): COMPARE_BATCH=32 bash eval/gpu/sim_trials.sh speed 20 32 2
@@ -42,6 +43,12 @@ if [ "$MODE" = gsmr ]; then
   echo "[table III done at $(( $(date +%s) - t0 )) s]"
 elif [ "$MODE" = speed ]; then
   BATCHES=${3:-8192,32768}; WORKERS=${4:-16,24}
+  # SHORT=1: only what issue 16 still lacks (the culls' MJX-CPU agreement beside the default, and
+  # sim.bench with OLD_SIM), without the old-trial baseline, the batch sweep and the profile,
+  # which ran on 2026-12-24; the full flow (4 configurations x a 16-process cross-check of
+  # ~80 s each) no longer fits one 10-minute call
+  BENCH_EXTRA="--batch-sweep $BATCHES --baseline-set hold_s=0.2 --profile-step"
+  [ -n "${SHORT:-}" ] && { BENCH_EXTRA=""; WORKERS=${4:-16}; }
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null; echo "$(nproc) CPUs"
   python -m sim.bench --scenes 160 --workers "$WORKERS" 2>&1 | quiet | tee "$OUT/sim_bench.log" | tail -20
   echo "[sim.bench done at $(( $(date +%s) - t0 )) s]"
@@ -50,14 +57,13 @@ elif [ "$MODE" = speed ]; then
     # 9a8e017`: before bf32e5d's labels and b7e8f7e's encoding; the same VERSION 2 world and
     # bytes): the before/after of sim.bench on one machine
     (cd "$OLD_SIM" && PYTHONPATH=/tmp/site:$PWD python -m sim.bench --scenes 160 --workers 16 2>&1 | quiet \
-        | tee "$OUT/sim_bench_old.log" | tail -8)
+        | tee "$OUT/sim_bench_old.log" | tail -12)
     echo "[sim.bench of $OLD_SIM done at $(( $(date +%s) - t0 )) s]"
   fi
   # baseline = the trial settings of the H100 run of 2026-12-13 (4,533 trials/s at 8192: a 0.2 s
   # hold); compare1/2 = MJX's pair cull to the 12 / 8 nearest pairs per collision function
-  python -m eval.sim_trials --benchmark --data "$DATA" --batch "${COMPARE_BATCH:-8192}" --batch-sweep "$BATCHES" --layout-groups 1 \
-      --baseline-set hold_s=0.2 --compare physics.max_geom_pairs=12 --compare physics.max_geom_pairs=8 \
-      --profile-step \
+  python -m eval.sim_trials --benchmark --data "$DATA" --batch "${COMPARE_BATCH:-8192}" --layout-groups 1 \
+      --compare physics.max_geom_pairs=12 --compare physics.max_geom_pairs=8 $BENCH_EXTRA \
       --cpu-procs 16 --out "$OUT/speed" --compile-cache /tmp/jax_cache 2>&1 | quiet \
       | tee "$OUT/trial_benchmark.log" | tail -60
   echo "[trial benchmark done at $(( $(date +%s) - t0 )) s]"
