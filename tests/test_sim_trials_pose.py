@@ -165,8 +165,10 @@ def test_trial_build_bench_builds_and_dumps(dataset, tmp_path, capsys):
     """eval/bench_trial_build.py: the benchmark's draw built, timed and dumped for a bit-compare."""
     from eval import bench_trial_build as btb
     out = tmp_path / "b.npz"
-    assert btb.main(["--data", str(dataset), "--split", "all", "--trials", "6", "--dump", str(out)]) == 0
-    assert "built 6 trials in 1 layout(s)" in capsys.readouterr().out
+    assert btb.main(["--data", str(dataset), "--split", "all", "--trials", "6", "--dump", str(out),
+                     "--cpu-check", "3", "--cpu-procs", "0"]) == 0
+    printed = capsys.readouterr().out
+    assert "built 6 trials in 1 layout(s)" in printed and "CPU MuJoCo, 0 processes, 3 trials of " in printed
     dumped = np.load(out)
     assert dumped["0/plan"].shape[0] == len(dumped["0/target"]) >= 1 and "0/fields/geom_size" in dumped.files
 
