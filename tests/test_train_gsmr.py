@@ -92,7 +92,7 @@ def test_no_flags_on_a_gpu_is_the_recipe_the_ab_chose(monkeypatch):
     reference = gsmr.model_config(quick)
     assert (reference.norm_impl, reference.nms_impl) == ("flax", "fixed_point")
     assert (cfg["optim"]["name"], cfg["optim"]["lr"], cfg["optim"]["weight_decay"]) == ("adamw", 2e-4, 0.05)
-    assert cfg["train"]["steps"] == 5500 and cfg["train"]["batch_size"] == 32
+    assert cfg["train"]["steps"] == 9000 and cfg["train"]["batch_size"] == 32
     assert cfg["dataset"]["split"] == "image"
 
 

@@ -60,7 +60,7 @@ render() {   # DIR SCENES SEED, skipped when a complete copy is already there (a
 }
 
 if [ "$MODE" = ab ]; then
-  AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-5500}; SPLIT=image   # the A/B is image-wise
+  AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-9000}; SPLIT=image   # the A/B is image-wise
   render $TRAIN "$SCENES" 0; render $SEL "${SEL_SCENES:-100}" 2; render $TEST "${TEST_SCENES:-200}" 1
   stamp data
   # decay_at scaled so the schedule is exactly that of a TOTAL-step run (no decay inside AB)
@@ -84,7 +84,7 @@ EOF
     stamp "evaluated $R"
   done
 else
-  R=${2:?recipe}; MAXS=${3:-300}; TOTAL=${4:-5500}
+  R=${2:?recipe}; MAXS=${3:-300}; TOTAL=${4:-9000}
   WD=/tmp/runs/recipe_$R; [ "$SPLIT" = image ] || WD=/tmp/runs/recipe_${R}_$SPLIT
   # A machine that went cold since the `ab` call has no data: render it again (same seeds,
   # same files), so this mode alone is one whole run: render, train from scratch, evaluate.
