@@ -128,6 +128,41 @@ def test_target_index_finds_other_images():
         GSMRBatches(ds, 2, dataclasses.replace(CFG, target_mode="instance"))
 
 
+@pytest.mark.parametrize("mode", ["instance", "category"])
+def test_target_other_prob_mixes_same_image_and_other_image_targets(mode):
+    """target_other_prob p: a share p of targets from another image, the rest the same-image
+    cut; 0 is exactly "same" (same batches), and out of [0, 1] is a clear error."""
+    ds = ToyScenes(8)
+    index = TargetIndex.build(len(ds), ds.__getitem__, needs_grasps=True)
+    sample, inst = ds[0], 0
+    mask, box = sample.masks[inst], sample.boxes[inst]
+
+    def same_cut_share(p: float) -> float:
+        b = GSMRBatches(ds, 2, dataclasses.replace(CFG, target_mode=mode, target_other_prob=p),
+                        seed=0, target_index=index)
+        hits = 0
+        for s in range(200):
+            t = b._target_image(sample, 0, inst, np.random.default_rng(s))
+            ref_rng = np.random.default_rng(s)
+            if 0.0 < p < 1.0:
+                ref_rng.random()                      # the mix's own draw comes first
+            ref = make_target(sample.image, mask, box, ref_rng, CFG.target_size, CFG.target_background,
+                              CFG.target_flip_prob, CFG.target_rotate_prob)
+            hits += np.array_equal(t, ref)
+        return hits / 200
+
+    assert same_cut_share(0.0) == 1.0
+    assert 0.35 < same_cut_share(0.5) < 0.65
+    assert same_cut_share(1.0) < 0.1                 # another image's object: another crop
+    same = GSMRBatches(ds, 2, CFG, seed=3)
+    never = GSMRBatches(ds, 2, dataclasses.replace(CFG, target_mode=mode, target_other_prob=0.0),
+                        seed=3, target_index=index)
+    assert _equal(same.batch(1)[0], never.batch(1)[0])
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="target_other_prob"):
+            dataclasses.replace(CFG, target_other_prob=bad)
+
+
 # --------------------------------------------------------------------------- augmentation
 @pytest.mark.parametrize("move", ["flip_lr", "flip_ud", "rot180", "rot90", "rot270"])
 def test_moved_grasps_stay_on_moved_masks(move):

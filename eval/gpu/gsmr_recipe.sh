@@ -19,7 +19,10 @@
 #       when /tmp/UMD_i exists (eval/gpu/composite.sh). EVAL=none stops after training, so
 #       a call in the middle of a chain spends its whole budget training (on 2026-12-24 the
 #       evaluations took ~110 s after the first call's training and ~320 s after the second's).
-# RECIPE is sgd or adamw. Evaluation JSONs and logs go to $OUT (or ./gpu_out).
+# RECIPE is sgd, adamw or adamw_xview (adamw with half of the targets from the other view,
+# data.target_mode=instance, data.target_other_prob=0.5). RECIPES="adamw adamw_xview" picks
+# the recipes the `ab` mode compares (default "sgd adamw"); SEL_TABLE3=N adds N presentations of
+# simulated Table III (cross-view targets) on the selection set to each. Evaluation JSONs and logs go to $OUT (or ./gpu_out).
 # A CPU dry run of the whole flow (checks this script, not a result):
 #   RECIPE_CONFIG=tiny SEL_SCENES=4 TEST_SCENES=4 TRIALS=8 bash eval/gpu/gsmr_recipe.sh ab 4 8 8
 #   RECIPE_CONFIG=tiny TRIALS=8 bash eval/gpu/gsmr_recipe.sh continue adamw 60 8
@@ -44,6 +47,11 @@ recipe_args() {   # the two recipes compared; everything else is the `quick` con
   case $1 in
     sgd)   echo "--set optim.name=sgd $SPEED" ;;            # lr 0.02, momentum 0.9, wd 1e-4, clip 5 (paper)
     adamw) echo "--set optim.name=adamw --set optim.lr=0.0002 --set optim.weight_decay=0.05 $SPEED" ;;   # = train/configs/gsmr_r18_adamw.py
+    # adamw, half of the targets cut from another image of the same object (the scene's other
+    # view), as simulated Table III and a user's own photo present it; the other half the
+    # same-image cut of the paper's protocol
+    adamw_xview) echo "$(recipe_args adamw) --set data.target_mode=instance --set data.target_other_prob=0.5" ;;
+    *) echo "unknown recipe '$1' (sgd, adamw, adamw_xview)" >&2; exit 2 ;;
   esac
 }
 
@@ -65,7 +73,7 @@ if [ "$MODE" = ab ]; then
   stamp data
   # decay_at scaled so the schedule is exactly that of a TOTAL-step run (no decay inside AB)
   DECAY=$(python -c "print(0.8 * $TOTAL / $AB)")
-  for R in sgd adamw; do
+  for R in ${RECIPES:-sgd adamw}; do
     WD=/tmp/runs/recipe_$R
     python -m train.gsmr --config "$CONFIG" --split image --data $TRAIN --workdir $WD --steps "$AB" \
         $(recipe_args $R) --set optim.decay_at=$DECAY --set train.max_train_seconds=400 --no-progress \
@@ -79,6 +87,11 @@ print(f"{sys.argv[1]}: step {r['step']}, loss {r['loss']:.4f}, {r.get('images_pe
 EOF
     stamp "trained $R"
     evaluate $WD $SEL "sel_${R}"
+    # SEL_TABLE3=N: also N presentations of simulated Table III on the selection set, whose
+    # target is the object cut from the scene's other view (detected / false positives)
+    [ "${SEL_TABLE3:-0}" -gt 0 ] && python -m eval.sim_trials --grasps gsmr --workdir $WD --data $SEL --split all \
+        --trials "$SEL_TABLE3" --score-threshold 0.5 --cpu-procs 16 --cross-check 0 --out "$OUT/sel_table3_${R}" \
+        --compile-cache /tmp/jax_cache 2>&1 | quiet | grep --line-buffered -E "total|unstable"
     # the test set too, in case no later call comes
     [ -n "${AB_TEST:-}" ] && evaluate $WD $TEST "test_${R}_step${AB}"
     stamp "evaluated $R"

@@ -62,6 +62,9 @@ class ExampleConfig:
     max_instances: int = 5
     max_grasps: int = 10
     target_mode: str = "same"              # "same" | "instance" | "category"
+    # with target_mode "instance" / "category": the chance an example takes its target from
+    # another image; otherwise it is the same-image cut (a mix: 1.0 = always another image)
+    target_other_prob: float = 1.0
     target_background: str = "mean"       # "mean" | "zero"
     target_flip_prob: float = 0.5
     target_rotate_prob: float = 0.5
@@ -71,6 +74,8 @@ class ExampleConfig:
     def __post_init__(self):
         if self.target_mode not in TARGET_MODES:
             raise ValueError(f"data.target_mode must be one of {TARGET_MODES}, got {self.target_mode!r}")
+        if not 0.0 <= self.target_other_prob <= 1.0:
+            raise ValueError(f"data.target_other_prob must be in [0, 1], got {self.target_other_prob!r}")
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"data.image_size must be (H, W), got {self.image_size!r}")
 
@@ -346,7 +351,11 @@ class GSMRBatches(RandomAccessBatches):
     def _target_image(self, sample: Sample, index: int, inst: int, rng: np.random.Generator) -> np.ndarray:
         c = self.cfg
         src, src_inst = sample, inst
-        if c.target_mode != "same":
+        # the draw only exists for a mix, so target_other_prob 1.0 keeps the random stream of
+        # the plain "instance" / "category" modes and 0.0 that of "same"
+        p = c.target_other_prob
+        other = c.target_mode != "same" and (p >= 1.0 or (p > 0.0 and rng.random() < p))
+        if other:
             key = TargetIndex.instance_keys(sample)[inst]
             cands = self.target_index.candidates(c.target_mode, index, int(sample.category_ids[inst]), key)
             if cands:

@@ -30,6 +30,7 @@ def get_config() -> dict:
         },
         "data": {                        # jaxtog.data.pipeline.ExampleConfig (sizes come from model)
             "max_instances": 5, "max_grasps": 10, "target_mode": "same", "target_background": "mean",
+            "target_other_prob": 1.0,    # with target_mode instance/category: the share from another image
             "target_flip_prob": 0.5, "target_rotate_prob": 0.5,
             "augment": {"flip_lr": 0.5, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2, "hue": 0.02},
         },
