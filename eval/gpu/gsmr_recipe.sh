@@ -26,6 +26,8 @@
 # A CPU dry run of the whole flow (checks this script, not a result):
 #   RECIPE_CONFIG=tiny SEL_SCENES=4 TEST_SCENES=4 TRIALS=8 bash eval/gpu/gsmr_recipe.sh ab 4 8 8
 #   RECIPE_CONFIG=tiny TRIALS=8 bash eval/gpu/gsmr_recipe.sh continue adamw 60 8
+#   RECIPE_CONFIG=tiny SEL_SCENES=4 TEST_SCENES=4 TRIALS=8 RECIPES="adamw adamw_xview" SEL_TABLE3=8 \
+#       bash eval/gpu/gsmr_recipe.sh ab 4 8 8      (190 s on the 2-core CPU, 2026-12-24, from clean /tmp)
 #   (and on a fresh machine, with no `ab` call before: add TRAIN_SCENES=8 TEST_SCENES=4; 139 s
 #   on the 2-core CPU, 2026-12-23)
 set -uo pipefail
