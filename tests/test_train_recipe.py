@@ -66,3 +66,16 @@ def test_scaled_decay_gives_a_short_run_the_long_runs_schedule(warmup):
     np.testing.assert_allclose([float(short(s)) for s in steps[steps < ab]],
                                [float(long(s)) for s in steps[steps < ab]], rtol=1e-6)
     assert float(long(4399)) == pytest.approx(2e-4) and float(long(4400)) == pytest.approx(2e-5)
+
+
+@pytest.mark.parametrize("args,env", [(["continue", "adamx", "1"], {}),
+                                      (["ab", "4"], {"RECIPES": "adamw bogus"})])
+def test_gsmr_recipe_sh_stops_on_an_unknown_recipe(tmp_path, args, env):
+    """A misspelt recipe is a clear error before anything renders or trains (inside
+    ``$(recipe_args ...)`` it would only end a subshell and train the bare config)."""
+    import os
+    import subprocess
+    script = Path(__file__).resolve().parents[1] / "eval" / "gpu" / "gsmr_recipe.sh"
+    r = subprocess.run(["bash", str(script), *args], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "OUT": str(tmp_path / "out"), **env})
+    assert r.returncode == 2 and "unknown recipe" in r.stderr and "[data" not in r.stdout

@@ -69,6 +69,9 @@ render() {   # DIR SCENES SEED, skipped when a complete copy is already there (a
   [ "$3" = 0 ] || cat "$1/data_split/training_0.txt" "$1/data_split/validation_0.txt" > "$1/data_split/all_0.txt"
 }
 
+# a misspelt recipe stops here: inside $(recipe_args ...) its error would only end the subshell
+if [ "$MODE" = ab ]; then CHECK=${RECIPES:-sgd adamw}; else CHECK=${2:-}; fi
+for R in $CHECK; do recipe_args "$R" > /dev/null || exit 2; done
 if [ "$MODE" = ab ]; then
   AB=${2:-1500}; SCENES=${3:-4000}; TOTAL=${4:-9000}; SPLIT=image   # the A/B is image-wise
   render $TRAIN "$SCENES" 0; render $SEL "${SEL_SCENES:-100}" 2; render $TEST "${TEST_SCENES:-200}" 1
