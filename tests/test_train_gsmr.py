@@ -122,13 +122,14 @@ def test_training_data_image_and_object_wise(tmp_path):
 # --------------------------------------------------------------------------- acceptance
 @pytest.mark.slow
 def test_tiny_config_overfits_one_synthetic_scene(tmp_path, capsys):
-    """One rendered 160x128 scene (5 objects, 4 categories, one of them twice); 600 steps
+    """One rendered 160x128 scene (5 objects, 4 categories, one of them twice); 450 steps
     of the tiny config on it, read through the decoded-sample cache; then the GSMR protocol
     (eval.gsmr) on the same image.
 
-    600, not the earlier 900, to keep the suite within its time: on the 2-core AVX2 machine
-    (2026-12-23) both 450 and 600 steps passed every assertion below with box AP 0.975,
-    AP50 1.0, GA50 1.0 and all 5 instances found (loss ratio 0.08 and 0.11)."""
+    450, not the earlier 900 and 600, to keep the suite within its time (it was 939 s on
+    2026-12-24 with 600): on the 2-core AVX2 machine (2026-12-23) both 450 and 600 steps
+    passed every assertion below with box AP 0.975, AP50 1.0, GA50 1.0 and all 5 instances
+    found (loss ratio 0.08 and 0.11)."""
     pytest.importorskip("mujoco")
     from sim.make_dataset import DatasetConfig, generate
     root = tmp_path / "scene"
@@ -141,17 +142,17 @@ def test_tiny_config_overfits_one_synthetic_scene(tmp_path, capsys):
     assert len(lines) == 1
     (root / "data_split" / "one.txt").write_text(lines[0] + "\n")
     wd = tmp_path / "run"
-    rc = gsmr.main(["--config", "tiny", "--data", str(root), "--workdir", str(wd), "--steps", "600",
+    rc = gsmr.main(["--config", "tiny", "--data", str(root), "--workdir", str(wd), "--steps", "450",
                     "--batch-size", "1", "--no-progress", "--set", "dataset.train_split=one",
                     "--set", "data.augment={}", "--set", "data.target_flip_prob=0.0",
                     "--set", "data.target_rotate_prob=0.0", "--set", "train.log_every=100",
-                    "--set", "train.checkpoint_every=600", "--set", "train.decode_cache=True"])
+                    "--set", "train.checkpoint_every=450", "--set", "train.decode_cache=True"])
     assert rc == 0
     # trained from the decoded-sample cache (as the GPU configs do), which is gone afterwards
     assert "decoded 1 samples once into" in capsys.readouterr().out
     assert not list(wd.glob("decoded-p*"))
     rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
-    assert rows[-1]["step"] == 600 and rows[-1]["loss"] < 0.25 * rows[0]["loss"]
+    assert rows[-1]["step"] == 450 and rows[-1]["loss"] < 0.25 * rows[0]["loss"]
 
     import eval.gsmr as eg
     from jaxtog.data.ocid import OCIDGrasp
