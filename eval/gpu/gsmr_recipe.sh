@@ -45,7 +45,7 @@ SPLIT=${SPLIT:-image}   # `continue` only: SPLIT=object trains and evaluates obj
 # The four switches that compute the same function, on in r18_adamw since 2026-12-24 (quick
 # 456 -> 619 images/s on an H200); both recipes get them, so an A/B stays on one code path.
 SPEED="--set model.norm_impl=fused --set model.roi_align_impl=gather_f32 --set model.nms_impl=packed --set model.proposal_topk=per_level"
-recipe_args() {   # the two recipes compared; everything else is the `quick` config
+recipe_args() {   # the recipes compared; everything else is the `quick` config
   case $1 in
     sgd)   echo "--set optim.name=sgd $SPEED" ;;            # lr 0.02, momentum 0.9, wd 1e-4, clip 5 (paper)
     adamw) echo "--set optim.name=adamw --set optim.lr=0.0002 --set optim.weight_decay=0.05 $SPEED" ;;   # = train/configs/gsmr_r18_adamw.py

@@ -16,7 +16,9 @@ The schedule's length, on the image-wise test set at score 0.9 (the protocol's t
 - 9,000 steps (x 0.1 at 7,200), this default: 11.3 minutes over two chained calls (H200,
   2026-12-24, commit 7f0a35c, ``EVAL=none bash eval/gpu/gsmr_recipe.sh continue adamw 500
   9000`` then ``... 230 9000``): box AP 43.6, mask AP 51.3, GA 75.5 %. Both fit issue 15's
-  20 minutes of training; the longer one is better on every figure.
+  20 minutes of training. The longer one is better on Tables I/II and the composites; simulated
+  Table III did not move (detected 50.5 % in both). This comparison is on the test set (9,000
+  was the only length tried, named before the run), so it is an ablation, not a selection.
 
 It also turns on the four speed switches that compute the same function (fused GroupNorm,
 float32-accumulating RoIAlign backward, packed NMS, per-level proposal top-k): ``quick``
