@@ -205,38 +205,71 @@ def read_trace(trace_dir: Path) -> list[dict[str, Any]]:
     return out
 
 
+_KERNEL_SUFFIX = re.compile(r"_(\d+)$")
+
+
+def instruction_of(event: dict[str, Any], instrs: dict[str, dict[str, Any]]) -> str | None:
+    """The module instruction an event ran, else None. Inside a command buffer (a CUDA
+    graph) the GPU trace names the *buffer* in ``hlo_op`` (``command_buffer_1143``) and the
+    kernel in the event name, with ``_`` for the instruction's ``.`` (``input_scatter_fusion_7``
+    for ``input_scatter_fusion.7``): 11 ms of a 111 ms ``paper`` step ran there on an H100
+    (2026-12-24) and were missed, so the summary called them idle. Kernel names are read on
+    device lines only: on a host line such names mark launches nested in other events (the
+    batch-1 ``detect`` trace's host line summed 30 % over its wall with them)."""
+    args = event["args"] if isinstance(event["args"], dict) else {}
+    keys = [args.get("hlo_op"), event["name"]]
+    if event.get("process", "").startswith("/device:"):
+        keys.append(_KERNEL_SUFFIX.sub(r".\1", event["name"]))
+    for key in keys:
+        if key in instrs:
+            return key
+    return None
+
+
+def _op_lines(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]) -> set[tuple[str, str]]:
+    """The trace lines whose events are the module's ops, one view of each op only (its
+    kernels or its op event, never both): the GPU's "XLA Ops" lines where the trace has
+    them, else the line whose events match the most time."""
+    matched: collections.Counter = collections.Counter()
+    for e in events:
+        if instruction_of(e, instrs) is not None:
+            matched[(e["process"], e["thread"])] += e["dur_us"]
+    xla_ops = {k for k in matched if "XLA Ops" in k[1]}
+    if xla_ops or not matched:
+        return xla_ops
+    return {max(matched, key=matched.get)}
+
+
 def op_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]
               ) -> list[tuple[str, float, float]]:
     """``(instruction, microseconds, start microseconds)`` of the op events of the module,
-    from one line only (GPU: the "XLA Ops" threads; else the thread that matches most
-    time), so an op is never counted twice (its kernels and its op event)."""
-    per_thread: dict[tuple[str, str], list[tuple[str, float, float]]] = collections.defaultdict(list)
+    from :func:`_op_lines` only, so an op is never counted twice."""
+    lines = _op_lines(events, instrs)
+    out = []
     for e in events:
-        name = e["name"]
-        hlo = e["args"].get("hlo_op") if isinstance(e["args"], dict) else None
-        key = hlo if hlo in instrs else (name if name in instrs else None)
-        if key is not None:
-            per_thread[(e["process"], e["thread"])].append((key, e["dur_us"], e["ts"]))
-    if not per_thread:
-        return []
-    xla_ops = [k for k in per_thread if "XLA Ops" in k[1]]
-    if xla_ops:
-        return [x for k in xla_ops for x in per_thread[k]]
-    best = max(per_thread, key=lambda k: sum(d for _, d, _ in per_thread[k]))
-    return per_thread[best]
+        if (e["process"], e["thread"]) in lines:
+            name = instruction_of(e, instrs)
+            if name is not None:
+                out.append((name, e["dur_us"], e["ts"]))
+    return out
 
 
-def unmatched_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]) -> collections.Counter:
-    """Microseconds by name of the events on the GPU's "XLA Ops" lines that name no
-    instruction of the module (e.g. a command buffer's or another module's); they are in
-    no table of :func:`summarize`, so they are listed apart."""
-    out: collections.Counter = collections.Counter()
+def unmatched_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]
+                     ) -> list[tuple[str, float, float]]:
+    """``(label, microseconds, start)`` of the events on the op lines that name no
+    instruction of the module (a cuBLAS kernel or a memset inside a command buffer, another
+    module's op): device work in no table of :func:`summarize`, so listed apart (by
+    ``hlo_op``, else the event name) and counted as busy. Device lines only: on the CPU the op
+    line is the client thread, whose other events are Python's, not the device's."""
+    lines = {k for k in _op_lines(events, instrs) if k[0].startswith("/device:")}
+    if not lines:   # no op matched there: the GPU's op lines, if any, hold only unknown work
+        lines = {(e["process"], e["thread"]) for e in events
+                 if "XLA Ops" in e["thread"] and e["process"].startswith("/device:")}
+    out = []
     for e in events:
-        if "XLA Ops" not in e["thread"]:
-            continue
-        hlo = e["args"].get("hlo_op") if isinstance(e["args"], dict) else None
-        if hlo not in instrs and e["name"] not in instrs:
-            out[e["name"]] += e["dur_us"]
+        if (e["process"], e["thread"]) in lines and instruction_of(e, instrs) is None:
+            args = e["args"] if isinstance(e["args"], dict) else {}
+            out.append((str(args.get("hlo_op") or e["name"]), e["dur_us"], e["ts"]))
     return out
 
 
@@ -244,7 +277,7 @@ def busy_and_span(intervals: Sequence[tuple[float, float]]) -> tuple[float, floa
     """``(busy, span)`` of ``(start, duration)`` intervals: the length of their union (time
     when at least one op ran; overlapping streams counted once) and first start to last end.
     ``span - busy`` is time the device ran none of them: waits on the host (a while loop's
-    condition, a launch) or work the trace does not name."""
+    condition, a launch)."""
     if not intervals:
         return 0.0, 0.0
     iv = sorted((float(t), float(t) + float(d)) for t, d in intervals)
@@ -266,6 +299,9 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
     trace = read_trace(trace_dir)
     evs = op_events(trace, instrs)
     unmatched = unmatched_events(trace, instrs)
+    by_unmatched: collections.Counter = collections.Counter()
+    for label, dur, _ in unmatched:
+        by_unmatched[label] += dur
     steps = max(int(steps), 1)
     by_kind, by_file, by_pass, by_op, by_scope = (collections.Counter() for _ in range(5))
     meta: dict[str, tuple[str, str, str]] = {}
@@ -290,16 +326,17 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
         by_scope[f"{scope(ins['op_name'])} ({'bwd' if backward else 'fwd'})"] += ms
         by_op[name] += ms
     total = sum(by_kind.values())
-    busy, span = busy_and_span(leaf)
+    busy, span = busy_and_span(leaf + [(ts, dur) for _, dur, ts in unmatched])
     ops = [{"op": n, "ms": round(t, 3), "share": t / total if total else 0.0, "kind": meta[n][0],
             "source": meta[n][1], "module": meta[n][2]} for n, t in by_op.most_common(top)]
     rnd = lambda c: {k: round(v, 3) for k, v in c.most_common()}
     return {"device_ms_per_step": round(total, 3), "op_events": len(evs), "steps": steps,
             # The op sum alone hid 32 of a 79 ms step (H200, 2026-12-24): busy vs span tells
-            # idle device time from ops that overlap.
+            # idle device time from ops that overlap; busy includes the unmatched device work.
             "busy_ms_per_step": round(busy / 1000.0 / steps, 3), "span_ms_per_step": round(span / 1000.0 / steps, 3),
             "idle_ms_per_step": round((span - busy) / 1000.0 / steps, 3),
-            "unmatched_ms_per_step": {k: round(v / 1000.0 / steps, 3) for k, v in unmatched.most_common(8)},
+            "unmatched_ms_per_step": {k: round(v / 1000.0 / steps, 3) for k, v in by_unmatched.most_common(8)},
+            "unmatched_total_ms_per_step": round(sum(by_unmatched.values()) / 1000.0 / steps, 3),
             "by_kind_ms": rnd(by_kind), "by_component_ms": rnd(by_file), "loops_ms": rnd(nested),
             "by_pass_ms": rnd(by_pass), "by_scope_ms": rnd(by_scope), "top_ops": ops}
 
