@@ -14,6 +14,8 @@
 #   MODE dry: the same flow on the tiny config at batch 2 (checks this script on a CPU).
 #   MODE short: for a call with < 5 min left: torchvision eager, ours paper all-on then
 #   base (each skipped if it would not fit), no profile, no warm-cache recompile.
+#   MODE all: no torchvision; paper all-on and quick all-on, both profiled, paper all's detect
+#   (188 s on an H100, 2026-12-24; `paper` mode in 540 s got no further than base there).
 # Writes $OUT/bench.json (everything), log.txt, torch_compile.json, profiles.tgz.
 set -uo pipefail
 MODE=${1:-paper}; BUDGET=${2:-540}
@@ -37,13 +39,16 @@ EXTRA="--warm-compile --profile /tmp/prof --profile-variants base,all,quick:base
 DETECT="--detect-variants base,all --detect-bf16"
 case $MODE in
   short) VARIANTS=all,base; TORCH=eager; EXTRA=""; DETECT="--detect-variants all" ;;
+  all) VARIANTS=all,quick:all; TORCH=none; DETECT="--detect-variants all --detect-bf16"
+       EXTRA="--profile /tmp/prof --profile-variants all,quick:all --profile-steps 3" ;;
   dry) VARIANTS=base,all,@components,roi_dense; TORCH=eager; CFG=tiny; BS=2 ;;
   paper) VARIANTS=base,all,@components,quick:all,quick:base,roi_f32,gn_fused,nms_packed,roi_dense; TORCH=eager,fast ;;
   quick) VARIANTS=quick:base,quick:all,@components,quick:roi_f32,quick:gn_fused,quick:nms_packed,quick:roi_dense
          TORCH=eager ;;
-  *) echo "MODE must be paper, quick, short or dry, got $MODE"; exit 2 ;;
+  *) echo "MODE must be paper, quick, short, all or dry, got $MODE"; exit 2 ;;
 esac
-python -m eval.bench_gsmr --config $CFG --batch-size $BS --steps 10 --torch $TORCH --torch-steps 10 \
+if [ "$TORCH" = none ]; then TORCH_ARGS="--no-torch"; else TORCH_ARGS="--torch $TORCH --torch-steps 10"; fi
+python -m eval.bench_gsmr --config $CFG --batch-size $BS --steps 10 $TORCH_ARGS \
     --variants $VARIANTS $DETECT $EXTRA \
     --deadline-at $((END - 25)) --json "$OUT/bench.json" 2>&1 | quiet | grep --line-buffered -v '^{' | tee "$OUT/log.txt" | tail -n 25
 echo "[bench done at $(( $(date +%s) - T0 )) s]"
