@@ -142,7 +142,19 @@ def _pose_errors(rows: list[dict]) -> dict | None:
 # --------------------------------------------------------------------------- GSMR-CNN
 @register_source("gsmr")
 class GSMRSource(GraspSource):
-    """Top detection per (image, target): matched to ground truth, its grasp executed."""
+    """Top detection per (image, target): matched to ground truth, its grasp executed.
+
+    Two readings of "detected", both reported:
+
+    * *instance*: the top detection is the presented object itself;
+    * *category*: it is an instance of the presented object's category. That is what
+      GSMR-CNN is trained and scored (Tables I/II) to find: its ground truth is every
+      instance of the target's category. The synthetic scenes draw categories with
+      replacement, so a scene can hold two instances of the category. The top detection of
+      the other one is a false positive in the instance reading and a hit in this one.
+
+    Every category-level hit is executed, on the instance it matched; the instance columns
+    count only the trials on the presented object."""
 
     name = "gsmr"
     iou_threshold = 0.5
@@ -199,48 +211,64 @@ class GSMRSource(GraspSource):
             target_img = cut_target(read_rgb(ref.path("rgb", "png")), mask, box,
                                     self.predictor.target_size, "mean")
             det = self.predictor.predict(scene, target_img)
-            pres = {"image": img.key, "target": target, "category": cats.get(target, "?"), "detected": False,
-                    "false_positive": False, "score": None}
+            category = cats.get(target, "?")
+            pres = {"image": img.key, "target": target, "category": category, "score": None, "matched": None,
+                    "matched_category": None, "detected": False, "false_positive": False,
+                    "category_detected": False, "category_false_positive": False}
             if det["num_valid"] > 0:
                 top = int(np.argmax(det["scores"][:det["num_valid"]]))
                 iou = box_iou(det["boxes"][top:top + 1].astype(np.float64), boxes.astype(np.float64))[0] \
                     if len(boxes) else np.zeros(0)
                 hit = int(ids[int(np.argmax(iou))]) if len(iou) and iou.max() >= self.iou_threshold else -1
-                pres.update(score=float(det["scores"][top]), matched=hit, detected=hit == target,
-                            false_positive=hit != target)
-                if hit == target:
-                    reqs.append(td.TrialRequest(img, target, np.asarray(det["grasps"][top], np.float64),
+                same_category = hit >= 0 and category != "?" and cats.get(hit) == category
+                pres.update(score=float(det["scores"][top]), matched=hit, matched_category=cats.get(hit),
+                            detected=hit == target, false_positive=hit != target,
+                            category_detected=same_category, category_false_positive=not same_category)
+                if same_category:
+                    reqs.append(td.TrialRequest(img, hit, np.asarray(det["grasps"][top], np.float64),
                                                 info={"presentation": len(self.presentations),
-                                                      "score": pres["score"]}))
+                                                      "score": pres["score"], "exact": hit == target}))
             self.presentations.append(pres)
         return reqs
+
+    COUNTS = ("trials", "detected", "success", "false_positives", "unstable",
+              "category_detected", "category_success", "category_false_positives", "category_unstable")
 
     def report(self, rows):
         by_pres = {r["info"]["presentation"]: r for r in rows}
         cats: dict[str, dict[str, int]] = {}
         for i, p in enumerate(self.presentations):
             r = by_pres.get(i)
-            cat = p["category"]
-            c = cats.setdefault(cat, {"trials": 0, "detected": 0, "success": 0, "false_positives": 0,
-                                      "unstable": 0})
+            c = cats.setdefault(p["category"], dict.fromkeys(self.COUNTS, 0))
             c["trials"] += 1
             c["detected"] += int(p["detected"])
             c["false_positives"] += int(p["false_positive"])
+            c["category_detected"] += int(p["category_detected"])
+            c["category_false_positives"] += int(p["category_false_positive"])
             if r and not r["skipped"]:
-                c["success"] += int(r["success"])
-                c["unstable"] += int(r["unstable"])
+                c["category_success"] += int(r["success"])
+                c["category_unstable"] += int(r["unstable"])
+                if p["detected"]:
+                    c["success"] += int(r["success"])
+                    c["unstable"] += int(r["unstable"])
         lines = ["Table III layout (simulated): per object, detected / presented, grasp success over "
-                 "detected, false positives",
-                 f"  {'object':14s} {'detected':>14s} {'grasp success':>18s} {'false pos.':>10s}"]
-        tot = {"trials": 0, "detected": 0, "success": 0, "false_positives": 0, "unstable": 0}
-        for cat in sorted(cats):
-            c = cats[cat]
-            for k in tot:
-                tot[k] += c[k]
+                 "detected, false positives; as the presented instance, and as any instance of its "
+                 "category (what GSMR-CNN is trained to find)",
+                 f"  {'':14s} {'---- the presented instance ----':>45s}   {'---- any instance of its category ----':>47s}",
+                 f"  {'object':14s} {'detected':>14s} {'grasp success':>18s} {'false pos.':>10s}"
+                 f"   {'detected':>16s} {'grasp success':>18s} {'false pos.':>10s}"]
+        tot = dict.fromkeys(self.COUNTS, 0)
+        for cat in sorted(cats) + ["total"]:
+            c = tot if cat == "total" else cats[cat]
+            if cat != "total":
+                for k in tot:
+                    tot[k] += c[k]
             lines.append(f"  {cat:14s} {rate(c['detected'], c['trials']):>14s} "
-                         f"{rate(c['success'], c['detected']):>18s} {c['false_positives']:>10d}")
-        lines.append(f"  {'total':14s} {rate(tot['detected'], tot['trials']):>14s} "
-                     f"{rate(tot['success'], tot['detected']):>18s} {tot['false_positives']:>10d}")
-        if tot["unstable"]:
-            lines.append(f"  ({tot['unstable']} detected trials had unstable worlds: counted as not successful)")
-        return "\n".join(lines), {"per_category": cats, "total": tot}
+                         f"{rate(c['success'], c['detected']):>18s} {c['false_positives']:>10d}"
+                         f"   {rate(c['category_detected'], c['trials']):>16s} "
+                         f"{rate(c['category_success'], c['category_detected']):>18s} "
+                         f"{c['category_false_positives']:>10d}")
+        if tot["category_unstable"]:
+            lines.append(f"  ({tot['category_unstable']} detected trials had unstable worlds "
+                         f"({tot['unstable']} on the presented instance): counted as not successful)")
+        return "\n".join(lines), {"per_category": cats, "total": tot, "presentations": self.presentations}

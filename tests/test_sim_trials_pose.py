@@ -4,6 +4,8 @@ from __future__ import annotations
 import math
 import re
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -228,17 +230,51 @@ def test_gsmr_source_matches_detections_and_counts_table_iii(dataset, monkeypatc
         seen.update(kw)
         return _StubPredictor(answers)
     monkeypatch.setattr(jp.GSMRPredictor, "from_workdir", classmethod(from_workdir))
+    # every object of another category than instance 0's, so the instance and the category
+    # readings agree
+    import sim.scene as scene_mod
+    real_load = scene_mod.load_scene
+
+    def categories(first, rest):
+        def load(path):
+            spec = real_load(path)
+            objs = [dataclasses.replace(o, category=first if o.instance_id == int(ids[0]) else rest)
+                    for o in spec.objects]
+            return dataclasses.replace(spec, objects=objs)
+        return load
+    monkeypatch.setattr(scene_mod, "load_scene", categories("mug", "bowl"))
     src = ss.GRASP_SOURCES["gsmr"](argparse.Namespace(workdir="unused", score_threshold=0.4))
     assert seen == {"score_threshold": 0.4}
     reqs = src.requests([img], 0, np.random.default_rng(0))
     assert [p["detected"] for p in src.presentations] == [True] + [False] * (len(ids) - 1)
     assert [p["false_positive"] for p in src.presentations] == [False, True] + [False] * (len(ids) - 2)
-    assert len(reqs) == 1 and reqs[0].target == int(ids[0])
+    assert [p["category_detected"] for p in src.presentations] == [True] + [False] * (len(ids) - 1)
+    assert [p["category_false_positive"] for p in src.presentations] == [False, True] + [False] * (len(ids) - 2)
+    assert len(reqs) == 1 and reqs[0].target == int(ids[0]) and reqs[0].info["exact"]
     np.testing.assert_allclose(reqs[0].grasp, grasp)
     text, summary = src.report(_fake_rows(reqs, [True]))
     tot = summary["total"]
     assert (tot["trials"], tot["detected"], tot["success"], tot["false_positives"]) == (len(ids), 1, 1, 1)
+    assert (tot["category_detected"], tot["category_success"], tot["category_false_positives"]) == (1, 1, 1)
     assert "Table III" in text and "?" not in summary["per_category"]
+    assert summary["presentations"][1]["matched"] == int(ids[0])
+
+    # instances 0 and 1 of one category: presented instance 1, the top detection is instance 0
+    # -- a false positive as the instance, a hit as the category, and its grasp is executed on
+    # instance 0 (the object it found); success there counts only in the category columns
+    answers[:] = [(boxes[0], grasp), (boxes[0], grasp)] + [(None, None)] * (len(ids) - 2)
+    monkeypatch.setattr(scene_mod, "load_scene", categories("mug", "mug"))
+    src = ss.GRASP_SOURCES["gsmr"](argparse.Namespace(workdir="unused", score_threshold=0.4))
+    reqs = src.requests([img], 0, np.random.default_rng(0))
+    assert [p["detected"] for p in src.presentations][:2] == [True, False]
+    assert [p["category_detected"] for p in src.presentations][:2] == [True, True]
+    assert [r.target for r in reqs] == [int(ids[0]), int(ids[0])]
+    assert [r.info["exact"] for r in reqs] == [True, False]
+    text, summary = src.report(_fake_rows(reqs, [False, True]))
+    tot = summary["total"]
+    assert (tot["detected"], tot["success"], tot["false_positives"]) == (1, 0, 1)
+    assert (tot["category_detected"], tot["category_success"], tot["category_false_positives"]) == (2, 1, 0)
+    assert "2/%d" % len(ids) in text and "1/2 (50.0 %)" in text
 
 
 def test_cpu_backend_runs_the_whole_command_without_mjx(dataset, tmp_path):
