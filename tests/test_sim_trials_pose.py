@@ -1,10 +1,9 @@
 """Image grasp -> world grasp with a synthetic tilted camera, and dataset-backed trial building."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
-
-import dataclasses
 
 import numpy as np
 import pytest
