@@ -6,7 +6,8 @@
 newest ``perfetto_trace.json.gz`` below it is read); ``--hlo`` is the compiled module's
 text (``jitted.lower(...).compile().as_text()``). Every timed op event whose name is an
 instruction of that module (XLA names its op events after the HLO instructions, on the
-GPU in the "XLA Ops" line and on the CPU in the client thread) is given
+GPU in the "XLA Ops" line or the stream's line and on the CPU in the client thread; a kernel
+inside a CUDA graph by its kernel name, see :func:`instruction_of`) is given
 
 * a *kind*, from the instructions it runs (a fusion is "scatter" if it holds a scatter,
   else "conv", "matmul", "gather", "sort", "reduce" or "elementwise"; cuDNN / cuBLAS custom
