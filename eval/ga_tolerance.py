@@ -12,7 +12,7 @@ rectangles). The share that still passes is printed per COCO area bucket (the in
 area: small < 32^2, medium < 96^2, large).
 
 So a GA figure can be read as a pixel error. On the synthetic selection set (``sim.make_dataset
---scenes 100 --seed 2``, 2026-12-24), every grasp shifted 4 px passes in every bucket, 97-100 %
+--scenes 100 --seed 2``, 2026-12-25), every grasp shifted 4 px passes in every bucket, 97-100 %
 of those shifted 8 px and 69-94 % of those shifted 12 px; turned 25 deg, 99-100 %. A
 small-object GA of 59 % therefore means predictions about 10 px or 30 deg off or worse, not a
 check that is harsh on small objects.
