@@ -241,11 +241,11 @@ def _op_lines(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]
     return {max(matched, key=matched.get)}
 
 
-def op_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]
-              ) -> list[tuple[str, float, float]]:
+def op_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]],
+              lines: set[tuple[str, str]] | None = None) -> list[tuple[str, float, float]]:
     """``(instruction, microseconds, start microseconds)`` of the op events of the module,
-    from :func:`_op_lines` only, so an op is never counted twice."""
-    lines = _op_lines(events, instrs)
+    from :func:`_op_lines` only (or ``lines``, already found), so an op is never counted twice."""
+    lines = _op_lines(events, instrs) if lines is None else lines
     out = []
     for e in events:
         if (e["process"], e["thread"]) in lines:
@@ -255,14 +255,14 @@ def op_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]
     return out
 
 
-def unmatched_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]]
-                     ) -> list[tuple[str, float, float]]:
+def unmatched_events(events: Sequence[dict[str, Any]], instrs: dict[str, dict[str, Any]],
+                     lines: set[tuple[str, str]] | None = None) -> list[tuple[str, float, float]]:
     """``(label, microseconds, start)`` of the events on the op lines that name no
     instruction of the module (a cuBLAS kernel or a memset inside a command buffer, another
     module's op): device work in no table of :func:`summarize`, so listed apart (by
     ``hlo_op``, else the event name) and counted as busy. Device lines only: on the CPU the op
     line is the client thread, whose other events are Python's, not the device's."""
-    lines = {k for k in _op_lines(events, instrs) if k[0].startswith("/device:")}
+    lines = {k for k in (_op_lines(events, instrs) if lines is None else lines) if k[0].startswith("/device:")}
     if not lines:   # no op matched there: the GPU's op lines, if any, hold only unknown work
         lines = {(e["process"], e["thread"]) for e in events
                  if "XLA Ops" in e["thread"] and e["process"].startswith("/device:")}
@@ -298,8 +298,9 @@ def summarize(trace_dir: Path, hlo_text: str, steps: int = 1, top: int = 30) -> 
     instrs = parse_hlo(hlo_text)
     comps = _by_computation(instrs)
     trace = read_trace(trace_dir)
-    evs = op_events(trace, instrs)
-    unmatched = unmatched_events(trace, instrs)
+    lines = _op_lines(trace, instrs)            # one scan of the trace for both
+    evs = op_events(trace, instrs, lines)
+    unmatched = unmatched_events(trace, instrs, lines)
     by_unmatched: collections.Counter = collections.Counter()
     for label, dur, _ in unmatched:
         by_unmatched[label] += dur
