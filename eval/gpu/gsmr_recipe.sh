@@ -11,9 +11,10 @@
 #       prediction; with AB_TEST=1 also on the test set (the headline is the recipe the
 #       selection set picks; the other's test figure is an ablation).
 #   [SPLIT=object] [EVAL=none] bash eval/gpu/gsmr_recipe.sh continue RECIPE MAX_SECONDS [TOTAL_STEPS]
-#       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS (including its restore; on a
-#       fresh machine it renders the training set (TRAIN_SCENES, default 3000, seed 0) and the
-#       test set first and trains from scratch), then
+#       resumes /tmp/runs/recipe_RECIPE for at most MAX_SECONDS from the script's start
+#       (its restore included; on a fresh machine it renders the training set (TRAIN_SCENES,
+#       default 3000, seed 0) and the test set first, out of the same budget, and trains from
+#       scratch), then
 #       Tables I/II on the TEST set at the protocol threshold (0.9) and at 0.05, and the
 #       simulated Table III (its grasps executed in MJX), and the real-object composite AP
 #       when /tmp/UMD_i exists (eval/gpu/composite.sh). EVAL=none stops after training, so
@@ -107,6 +108,11 @@ else
   # A machine that went cold since the `ab` call has no data: render it again (same seeds,
   # same files), so this mode alone is one whole run: render, train from scratch, evaluate.
   render $TRAIN "${TRAIN_SCENES:-3000}" 0; render $TEST "${TEST_SCENES:-200}" 1; stamp data
+  # MAX_SECONDS counts from this script's start: a fresh machine's render comes out of the
+  # training budget, so `continue X 500` under `timeout 585` still stops and checkpoints in time
+  # (on 2026-12-25 a 66 s render plus a 500 s budget ran into the timeout, and the run resumed
+  # from its step-7,000 checkpoint instead of the stop's)
+  MAXS=$(( MAXS - ($(date +%s) - t0) )); [ "$MAXS" -ge 30 ] || MAXS=30
   python -m train.gsmr --config "$CONFIG" --split "$SPLIT" --data $TRAIN --workdir $WD --steps "$TOTAL" \
       $(recipe_args $R) --set train.max_train_seconds="$MAXS" --no-progress 2>&1 | quiet | tail -4
   cp $WD/metrics.jsonl "$OUT/metrics_${R}_$SPLIT.jsonl"
