@@ -1,7 +1,11 @@
 """``python -m eval.sim_trials --grasps ostog --workdir RUN``: OS-TOG's Table VI, simulated.
 
 Every (test image, database object whose category is in the image with at least 100
-visible pixels, task that applies to the object) is one *presentation* (``--trials N`` samples N of them). The pipeline
+visible pixels, task that some grasp could answer on the object:
+:func:`jaxtog.database.task_answerable`) is one *presentation* (``--trials N`` samples N of
+them). Since 2026-12-25 a task whose reference region is empty (a "NOT a" task on an object
+that is all ``a``, e.g. ``handover`` = "NOT grasp" of the synthetic banana) is left out and
+counted; before, it was presented and could only fail "in region". The pipeline
 (:class:`jaxtog.ostog.OSTOG`; the networks run once per image) answers it, and:
 
 * **detected**: a kept segment covers an instance of the object's category (mask IoU >= 0.5);
@@ -104,6 +108,7 @@ class OSTOGSource(GraspSource):
         self.args = args
         self.presentations: list[dict] = []
         self.hidden = 0
+        self.unanswerable = 0
 
     def _pipeline(self, root: Path):
         if self.ostog is None:
@@ -127,17 +132,24 @@ class OSTOGSource(GraspSource):
     def requests(self, images: Sequence[td.ImageRecord], n: int, rng: np.random.Generator
                  ) -> list[td.TrialRequest]:
         from eval.ostog_tables import MIN_VISIBLE, SceneTruth, visible_categories
-        from jaxtog.database import task_applies
+        from jaxtog.database import task_answerable, task_applies
         if not images:
             return []
         ostog = self._pipeline(images[0].seq.parent.parent)
         db = ostog.database
         todo = []
         self.hidden = 0
+        # (object, task) pairs whose reference region is empty: no grasp can answer them
+        # (jaxtog.database.task_answerable), so they are not presented; counted per image
+        empty = [(c, t) for c in db.objects for t in db.tasks
+                 if task_applies(db, c, t) and not task_answerable(db, c, t)]
+        self.unanswerable = 0
         for img in images:
             cats, hidden = visible_categories(img, MIN_VISIBLE)
             self.hidden += sum(c in db.objects for c in hidden)
-            todo += [(img, c, t) for c in db.objects if c in cats for t in db.tasks if task_applies(db, c, t)]
+            self.unanswerable += sum(c in cats for c, _ in empty)
+            todo += [(img, c, t) for c in db.objects if c in cats for t in db.tasks
+                     if task_applies(db, c, t) and (c, t) not in empty]
         if n and len(todo) > n:
             todo = [todo[i] for i in np.sort(rng.choice(len(todo), n, replace=False))]
         reqs: list[td.TrialRequest] = []
@@ -207,8 +219,9 @@ class OSTOGSource(GraspSource):
             lines.append(line(f"[{kind}]", per_kind[kind]))
         lines.append(f"  matched presentations without a grasp in the region: {tot['matched'] - tot['with_grasp']}; "
                      f"unstable worlds (counted as failures): {tot['unstable']}; (image, object) pairs not "
-                     f"presented, under {MIN_VISIBLE} visible pixels: {self.hidden}")
+                     f"presented, under {MIN_VISIBLE} visible pixels: {self.hidden}; (image, object, task) "
+                     f"triples not presented, their reference region empty: {self.unanswerable}")
         lines.append("  goals: matched >= 90 %, in region >= 95 %, success >= 90 % (paper, physical: 75.0 / 88.8 / "
                      "77.4 % intra-class)")
         return "\n".join(lines), {"per_object": per_obj, "per_constraint_kind": per_kind, "total": tot,
-                                  "presentations": self.presentations}
+                                  "unanswerable": self.unanswerable, "presentations": self.presentations}

@@ -284,10 +284,20 @@ def reference_mask(db: Database, object_name: str, task_name: str) -> np.ndarray
 
 
 def task_applies(db: Database, object_name: str, task_name: str) -> bool:
-    """Whether :func:`reference_mask` gives a region (False only for "a" without an a part)."""
+    """Whether :func:`reference_mask` can be asked (False only for "a" without an a part)."""
     obj = _lookup(db.objects, object_name, "object", db)
     c = _lookup(db.tasks, task_name, "task", db).constraint
     return c.kind != "part" or c.affordance in obj.parts
+
+
+def task_answerable(db: Database, object_name: str, task_name: str) -> bool:
+    """Whether some grasp could answer the task: it applies (:func:`task_applies`) and its
+    reference region is not empty. A "NOT a" task on an object whose ``a`` part is the whole
+    object (the synthetic database: a banana, box, can, fruit or tape roll is all ``grasp``, so
+    ``handover`` leaves nothing; a bowl or cup is all ``contain``) is asked legitimately, and
+    :meth:`jaxtog.OSTOG.predict` says its region is empty; the evaluations leave such pairs out
+    of their presentations and count them."""
+    return task_applies(db, object_name, task_name) and bool(reference_mask(db, object_name, task_name).any())
 
 
 def reference_image(db: Database, object_name: str, masked: bool = True) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxtog.database import (DatabaseError, database_to_dict, load_database, parse_constraint,
-                             reference_image, reference_mask, task_applies)
+                             reference_image, reference_mask, task_answerable, task_applies)
 
 from reader_fixtures import DB_H as H, DB_W as W, database_masks as _masks
 from reader_fixtures import write_database as _build, write_png as _write_png
@@ -43,6 +43,22 @@ def test_part_constraint_on_object_without_part_is_an_error(db):
     assert task_applies(db, "box", "handover") and task_applies(db, "hammer", "hammering")
     with pytest.raises(ValueError, match=r"'hammering'.*'grasp'.*'box'"):
         reference_mask(db, "box", "hammering")
+
+
+def test_a_not_a_task_on_an_object_that_is_all_a_applies_but_cannot_be_answered(tmp_path):
+    obj, _, _ = _masks()
+
+    def whole_box_is_grasp(data, root):
+        _write_png(root / "masks" / "box_grasp.png", obj)
+        data["objects"][1]["affordances"] = [{"name": "grasp", "mask_path": "masks/box_grasp.png"}]
+
+    db = load_database(_build(tmp_path, whole_box_is_grasp))
+    assert task_applies(db, "box", "handover") and not reference_mask(db, "box", "handover").any()
+    assert not task_answerable(db, "box", "handover")
+    assert task_answerable(db, "box", "hammering") and task_answerable(db, "box", "transport")
+    assert task_answerable(db, "hammer", "handover")
+    with pytest.raises(KeyError, match="no task 'juggling'"):
+        task_answerable(db, "hammer", "juggling")
 
 
 def test_unknown_names_in_queries(db):

@@ -162,10 +162,12 @@ def test_table_vi_source_requests_and_report(data):
     db = ostog.database
     t = next(iter(truths.values()))
     pres = src.presentations
-    # every (object in the image, task that applies): marker 13 tasks, bowl 13, frying pan 13 (-writing etc.)
+    # every (object in the image, task that applies): marker 13 tasks, bowl 13, frying pan 13
+    # (-writing etc.), less the bowl's "pouring" (below)
     want = sum(1 for c in ("marker", "bowl", "frying_pan") for task in db.tasks
                if db.tasks[task].constraint.kind != "part" or db.tasks[task].constraint.affordance in db.objects[c].parts)
-    assert len(pres) == want
+    want -= 1
+    assert len(pres) == want and src.unanswerable == 1
     assert all(not p["matched"] and not p["detected"] for p in pres if p["object"] == DROPPED)
     verdicts = {(p["object"], p["task"]): p["in_region"] for p in pres}
     # the chosen grasp sits on the marker's grasp part: in the region of "grasp" tasks and of
@@ -173,12 +175,14 @@ def test_table_vi_source_requests_and_report(data):
     assert verdicts[("marker", "hammering")] and verdicts[("marker", "transport")]
     assert not verdicts[("marker", "handover")]
     # the bowl's reference is all "contain" (seen from above): "pouring" (NOT contain) has an
-    # empty region and no grasp; its other tasks take the bowl's one grasp, in their region
+    # empty region, so no grasp can answer it and Table VI leaves it out (counted); the
+    # pipeline itself says so; the bowl's other tasks take its one grasp, in their region
     ref = db.objects["bowl"]
     assert not (ref.mask & ~ref.parts["contain"]).any()
-    pour = next(p for p in pres if p["object"] == "bowl" and p["task"] == "pouring")
-    assert pour["matched"] and pour["status"] == "no_grasp_in_region" and not pour["trial"]
-    assert all(p["in_region"] for p in pres if p["object"] == "bowl" and p["task"] != "pouring")
+    assert not any(p["object"] == "bowl" and p["task"] == "pouring" for p in pres)
+    pour = ostog.predict(t.image, "bowl", "pouring")
+    assert pour.status == "no_grasp_in_region" and "task region is empty" in pour.message
+    assert all(p["in_region"] for p in pres if p["object"] == "bowl")
     assert len(reqs) == sum(p["trial"] for p in pres) == sum(p["matched"] and p["has_grasp"] for p in pres)
     bowl_ids = {int(t.ids[k]) for k, c in enumerate(t.categories) if c == "bowl"}
     assert {r.target for r in reqs if r.info["task"] == "transport"} <= bowl_ids | {int(t.ids[t.categories.index("marker")])}
@@ -187,8 +191,9 @@ def test_table_vi_source_requests_and_report(data):
     text, summary = src.report(rows)
     tot = summary["total"]
     assert tot["presentations"] == want and tot["with_grasp"] == len(reqs) == tot["trials"]
-    assert tot["matched"] == len(reqs) + 1                                  # + the bowl's pouring
+    assert tot["matched"] == len(reqs)
     assert tot["success"] == (len(reqs) + 1) // 2
+    assert summary["unanswerable"] == 1 and "reference region empty: 1" in text
     # touched the grasp part: right for "grasp" and whole-object tasks, wrong for "NOT grasp"
     kinds = summary["per_constraint_kind"]
     assert kinds["part"]["task_part"] == kinds["part"]["trials"]

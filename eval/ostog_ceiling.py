@@ -1,0 +1,172 @@
+"""How often OS-TOG's task region can hold a grasp at all: the ground-truth ceiling of
+Table VI's "grasp in the task region" (no model involved).
+
+    python -m eval.ostog_ceiling --data DIR [--split NAME] [--images N] [--json OUT]
+
+Table VI (:mod:`eval.sim_source_ostog`) counts a matched presentation as *in region* when
+the chosen grasp's centre pixel lies in the instance's ground-truth task region. Here every
+presentation gets the best grasp detector there could be: the instance's own labelled
+grasps (``Annotations``, the rectangles the synthetic world writes). For every (image,
+database object with an instance of >= 100 visible pixels, task that applies) and every
+such instance of the object's category, the table counts:
+
+* ``region``: the task region (:meth:`eval.ostog_tables.SceneTruth.region`) is not empty;
+  a "NOT a" region is empty where the visible part of the object is all ``a``;
+* ``grasps``: the instance has labelled grasps;
+* ``reachable``: some labelled grasp's centre pixel (``floor``, as Table VI reads it) lies in
+  the region.
+
+``reachable / presentations`` is what a pipeline with perfect segmentation, matching,
+transfer and grasp candidates would score as "in region" (of matched). On the synthetic
+test set (``sim.make_dataset --scenes 200 --seed 1``, 400 images, 2026-12-25) it is
+**92.8 %**: the issue's goal of 95 % is above it. It is lowest on ring and box shapes, whose
+labelled grasps centre on the hole or on the other face (tape roll 66 %, box 79 %, mug 84 %).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from eval.ostog_tables import MIN_VISIBLE, SceneTruth
+from jaxtog.database import Database, load_database, task_answerable, task_applies
+from jaxtog.data.io import DatasetError
+from jaxtog.data.schema import SkipCounter
+from sim import trial_data as td
+
+COUNTS = ("presentations", "region", "grasps", "reachable")
+
+
+def centres_in(region: np.ndarray, grasps: np.ndarray) -> np.ndarray:
+    """``[G] bool``: grasp centres ``grasps[:, :2]`` (x, y pixels) whose floor pixel lies in
+    ``region [H, W] bool`` (outside the image: False)."""
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    h, w = region.shape
+    x, y = np.floor(g[:, 0]), np.floor(g[:, 1])
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    out = np.zeros(len(g), bool)
+    out[inside] = region[y[inside].astype(int), x[inside].astype(int)]
+    return out
+
+
+def image_rows(truth: SceneTruth, grasps: np.ndarray, grasp_ids: np.ndarray, db: Database,
+               min_pixels: int = MIN_VISIBLE) -> list[dict]:
+    """One row per (database object, task that applies, visible instance of its category) of
+    one image: ``object, task, kind, instance, answerable, region, grasps, reachable``
+    (``answerable``: :func:`jaxtog.database.task_answerable`, the reference region not empty).
+
+    ``grasps [R, 5]`` are the image's labelled grasps and ``grasp_ids [R]`` their instance ids.
+    """
+    rows = []
+    visible = [k for k in range(len(truth.ids)) if int(truth.masks[k].sum()) >= min_pixels]
+    for obj in db.objects:
+        ks = [k for k in visible if truth.categories[k] == obj]
+        for task in db.tasks:
+            if not ks or not task_applies(db, obj, task):
+                continue
+            c = db.tasks[task].constraint
+            answerable = task_answerable(db, obj, task)     # else Table VI leaves the pair out
+            for k in ks:
+                region = truth.region(k, c)
+                g = grasps[grasp_ids == truth.ids[k]]
+                rows.append({"object": obj, "task": task, "kind": c.kind, "instance": int(truth.ids[k]),
+                             "answerable": answerable, "region": bool(region.any()), "grasps": len(g) > 0,
+                             "reachable": bool(centres_in(region, g).any())})
+    return rows
+
+
+def tally(rows: Sequence[dict], key: str) -> dict[str, dict[str, int]]:
+    """``{rows[key]: {count: n}}`` over :data:`COUNTS`."""
+    out: dict[str, dict[str, int]] = {}
+    for r in rows:
+        d = out.setdefault(r[key], dict.fromkeys(COUNTS, 0))
+        d["presentations"] += 1
+        for c in COUNTS[1:]:
+            d[c] += int(r[c])
+    return out
+
+
+def ceiling(data: str | Path, split: str | None = None, images: int | None = None) -> dict:
+    """Rows and tallies (per object, per constraint kind, total) of an OCID-grasp folder with a
+    ``reference/database.json`` (what ``sim.make_dataset`` writes)."""
+    root = Path(data)
+    db_path = root / "reference" / "database.json"
+    if not db_path.is_file():
+        raise DatasetError(f"{db_path}: no database (this needs a synthetic dataset from sim.make_dataset)")
+    db = load_database(db_path)
+    recs = td.discover_images(root, split)[:images] if images else td.discover_images(root, split)
+    if not recs:
+        raise DatasetError(f"{root}: no images (split {split or 'all images'})")
+    skips = SkipCounter()
+    rows = []
+    for img in recs:
+        truth = SceneTruth.load(img)
+        grasps, meta = td.read_labels(img, skips)
+        ids = np.array([int(m["instance_id"]) for m in meta], np.int64)
+        for r in image_rows(truth, grasps, ids, db):
+            rows.append({"image": img.key, **r})
+    if not rows:
+        raise DatasetError(f"{root}: no presentation (no database object with {MIN_VISIBLE} visible pixels)")
+    asked = [r for r in rows if r["answerable"]]
+    total = tally(asked, "kind")
+    return {"data": str(root), "split": split, "images": len(recs), "rows": rows,
+            "unanswerable": {f"{o} / {t}": n for (o, t), n in
+                             Counter((r["object"], r["task"]) for r in rows if not r["answerable"]).items()},
+            "per_object": tally(asked, "object"), "per_kind": total,
+            "total": {c: sum(d[c] for d in total.values()) for c in COUNTS}, "skipped_labels": skips.report()}
+
+
+def format_table(result: dict) -> str:
+    def pct(d):
+        return f"{100 * d['reachable'] / d['presentations']:5.1f} %"
+
+    head = f"  {'':14s} {'presentations':>13s} {'region':>8s} {'grasps':>8s} {'reachable':>10s} {'ceiling':>8s}"
+
+    def line(name, d):
+        return (f"  {name:14s} {d['presentations']:13d} {d['region']:8d} {d['grasps']:8d} "
+                f"{d['reachable']:10d} {pct(d):>8s}")
+
+    out = [f"Table VI's 'grasp in the task region', ground-truth ceiling: {result['images']} images of "
+           f"{result['data']} (every visible instance; a labelled grasp's centre in the GT region)", head]
+    per = result["per_object"]
+    for name in sorted(per, key=lambda n: per[n]["reachable"] / per[n]["presentations"]):
+        out.append(line(name, per[name]))
+    out.append("  by constraint kind")
+    for name, d in result["per_kind"].items():
+        out.append(line(name, d))
+    out.append(line("all", result["total"]))
+    gone = result["unanswerable"]
+    out.append(f"  left out, the reference region empty (as Table VI does): {sum(gone.values())} "
+               f"({', '.join(f'{k} {n}' for k, n in gone.items()) or 'none'})")
+    out.append(f"  labels: {result['skipped_labels']}")
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m eval.ostog_ceiling", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="a sim.make_dataset folder (with reference/database.json)")
+    p.add_argument("--split", default=None, help="a data_split file name (default: every image)")
+    p.add_argument("--images", type=int, default=None, help="only the first N images")
+    p.add_argument("--json", default=None, help="write the tallies (and rows) here")
+    a = p.parse_args(argv)
+    if a.images is not None and a.images < 1:
+        p.error(f"--images must be >= 1, got {a.images}")
+    try:
+        result = ceiling(a.data, a.split, a.images)
+    except DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_table(result))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
