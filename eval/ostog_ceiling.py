@@ -17,10 +17,19 @@ such instance of the object's category, the table counts:
   the region.
 
 ``reachable / presentations`` is what a pipeline with perfect segmentation, matching,
-transfer and grasp candidates would score as "in region" (of matched). On the synthetic
-test set (``sim.make_dataset --scenes 200 --seed 1``, 400 images, 2026-12-25) it is
-**92.8 %**: the issue's goal of 95 % is above it. It is lowest on ring and box shapes, whose
-labelled grasps centre on the hole or on the other face (tape roll 66 %, box 79 %, mug 84 %).
+transfer and grasp candidates would score as "in region" (of matched). (Object, task) pairs
+whose reference region is empty (:func:`jaxtog.database.task_answerable`) are left out and
+listed, as Table VI leaves them out.
+
+On the synthetic test set (``sim.make_dataset --scenes 200 --seed 1``, 400 images; 2-core CPU,
+2026-12-25, 23 s) the ceiling is **94.9 %** of 23,736 presentations, just under the issue's
+goal of 95 %. Most of the gap is instances with no labelled grasp at all (715 of 23,736:
+the label generator found no grasp the gripper can make in that pose), mainly tape rolls
+(ceiling 68.9 %) and boxes (83.7 %). The rest (501) is instances whose labelled grasps all
+centre outside the task region, mainly "NOT grasp" on tools whose labelled grasps are all on
+the handle (scissors, spatula, trowel, frying pan, mug, knife). 586 presentations of 7 pairs with an empty reference
+region were left out (a banana, box, can, fruit or tape roll is all ``grasp``: ``handover``;
+a bowl or cup is all ``contain``: ``pouring``).
 """
 from __future__ import annotations
 
