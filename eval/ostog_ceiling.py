@@ -46,21 +46,10 @@ from eval.ostog_tables import MIN_VISIBLE, SceneTruth
 from jaxtog.database import Database, load_database, task_answerable, task_applies
 from jaxtog.data.io import DatasetError
 from jaxtog.data.schema import SkipCounter
+from jaxtog.geometry import grasp_centres_in
 from sim import trial_data as td
 
 COUNTS = ("presentations", "region", "grasps", "reachable")
-
-
-def centres_in(region: np.ndarray, grasps: np.ndarray) -> np.ndarray:
-    """``[G] bool``: grasp centres ``grasps[:, :2]`` (x, y pixels) whose floor pixel lies in
-    ``region [H, W] bool`` (outside the image: False)."""
-    g = np.asarray(grasps, np.float64).reshape(-1, 5)
-    h, w = region.shape
-    x, y = np.floor(g[:, 0]), np.floor(g[:, 1])
-    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-    out = np.zeros(len(g), bool)
-    out[inside] = region[y[inside].astype(int), x[inside].astype(int)]
-    return out
 
 
 def image_rows(truth: SceneTruth, grasps: np.ndarray, grasp_ids: np.ndarray, db: Database,
@@ -85,7 +74,7 @@ def image_rows(truth: SceneTruth, grasps: np.ndarray, grasp_ids: np.ndarray, db:
                 g = grasps[grasp_ids == truth.ids[k]]
                 rows.append({"object": obj, "task": task, "kind": c.kind, "instance": int(truth.ids[k]),
                              "answerable": answerable, "region": bool(region.any()), "grasps": len(g) > 0,
-                             "reachable": bool(centres_in(region, g).any())})
+                             "reachable": bool(grasp_centres_in(region, g).any())})
     return rows
 
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from eval.sim_sources import GraspSource, rate, register_source
 from jaxtog.data.io import DatasetError, MissingFileError
+from jaxtog.geometry import grasp_centres_in
 from sim import json_values as jv
 from sim import trial_data as td
 
@@ -170,9 +171,8 @@ class OSTOGSource(GraspSource):
                  "in_region": False, "trial": False, "grasp": None if res.grasp is None else res.grasp.tolist(),
                  "score": res.grasp_score, "rotation": res.rotation}
             if matched and res.grasp is not None:
-                gx, gy = int(np.floor(res.grasp[0])), int(np.floor(res.grasp[1]))
                 region = truth.region(k, constraint)
-                p["in_region"] = bool(0 <= gy < region.shape[0] and 0 <= gx < region.shape[1] and region[gy, gx])
+                p["in_region"] = bool(grasp_centres_in(region, np.asarray(res.grasp, np.float64)[None])[0])
                 p["trial"] = True
                 reqs.append(td.TrialRequest(img, int(truth.ids[k]), np.asarray(res.grasp, np.float64),
                                             info={"presentation": len(self.presentations), "task": t,

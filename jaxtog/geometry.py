@@ -204,6 +204,19 @@ def rotated_iou(a: Array, b: Array, chunk: int = 1 << 16) -> Array:
     return out
 
 
+def grasp_centres_in(region: Array, grasps: Array) -> Array:
+    """``[G] bool``: grasps ``[G, 5]`` whose centre's pixel (``floor(x), floor(y)``, the pixel
+    that covers it) is set in ``region [H, W] bool``; a centre off the image is False.
+    OS-TOG's "grasp in the task region" test."""
+    xp = _xp(region, grasps)
+    h, w = region.shape
+    col, row = xp.floor(grasps[..., 0]), xp.floor(grasps[..., 1])
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    r = xp.clip(row, 0, h - 1).astype(np.int32)
+    c = xp.clip(col, 0, w - 1).astype(np.int32)
+    return inside & region[r, c]
+
+
 # --------------------------------------------------------------------------- boxes
 def box_area(boxes: Array) -> Array:
     """``[..., 4]`` -> ``[...]`` area; inverted boxes count as zero."""

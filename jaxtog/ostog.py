@@ -72,6 +72,7 @@ import numpy as np
 
 from jaxtog.data.segments import SEGMENT_SIZE, SegmentTransform, magnified_segment
 from jaxtog.database import Database, load_database, reference_image, reference_mask, task_applies
+from jaxtog.geometry import grasp_centres_in
 
 SEGMENT_THRESHOLD = 0.9       # OS-TOG's instance-segmentation confidence
 GRASP_THRESHOLD = 0.5         # OS-TOG's grasp candidates: confidence > 0.5
@@ -471,15 +472,7 @@ class OSTOG:
 
     def select_grasp(self, candidates: GraspCandidates, region: np.ndarray) -> np.ndarray:
         """``[G] bool``: candidates whose centre pixel lies in ``region [H, W]``."""
-        h, w = region.shape
-        if not len(candidates):
-            return np.zeros(0, bool)
-        col = np.floor(candidates.grasps[:, 0]).astype(np.int64)
-        row = np.floor(candidates.grasps[:, 1]).astype(np.int64)
-        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-        out = np.zeros(len(candidates), bool)
-        out[inside] = region[row[inside], col[inside]]
-        return out
+        return grasp_centres_in(np.asarray(region, bool), np.asarray(candidates.grasps, np.float64).reshape(-1, 5))
 
     def reason(self, scene: SceneAnalysis, object_name: str, task_name: str) -> OSTOGResult:
         """The object/task half of :meth:`predict` on an analysed scene."""

@@ -107,3 +107,15 @@ def test_transform_grasps_flip():
     out = G.transform_grasps(g, flip)
     np.testing.assert_allclose(out[0, :4], [90, 5, 8, 4], atol=1e-9)
     assert G.angle_difference(out[0, 4], -0.4) < 1e-9
+
+
+def test_grasp_centres_in_reads_the_pixel_that_covers_the_centre():
+    import jax.numpy as jnp
+    region = np.zeros((4, 5), bool)
+    region[1, 2] = True
+    g = np.array([[2.9, 1.99, 5, 2, 0], [3.0, 1.0, 5, 2, 0], [-0.5, 1, 5, 2, 0], [2.5, 4.0, 5, 2, 0],
+                  [2.0, -0.01, 5, 2, 0]])
+    want = [True, False, False, False, False]
+    np.testing.assert_array_equal(G.grasp_centres_in(region, g), want)
+    np.testing.assert_array_equal(np.asarray(G.grasp_centres_in(jnp.asarray(region), jnp.asarray(g))), want)
+    assert G.grasp_centres_in(region, np.zeros((0, 5))).shape == (0,)

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from eval.ostog_ceiling import centres_in, image_rows, main, tally
+from eval.ostog_ceiling import image_rows, main, tally
 from eval.ostog_tables import SceneTruth
 from jaxtog.affordances import affordance_id
 from jaxtog.database import load_database
@@ -32,14 +32,6 @@ def _db(tmp_path, box_all_grasp=False):
         write_png(root / "masks" / "box_grasp.png", obj)
         data["objects"][1]["affordances"] = [{"name": "grasp", "mask_path": "masks/box_grasp.png"}]
     return load_database(write_database(tmp_path, mutate if box_all_grasp else None))
-
-
-def test_centre_pixels_are_read_as_table_vi_reads_them():
-    region = np.zeros((4, 5), bool)
-    region[1, 2] = True
-    g = np.array([[2.9, 1.99, 5, 2, 0], [3.0, 1.0, 5, 2, 0], [-0.5, 1, 5, 2, 0], [2.5, 4.0, 5, 2, 0]])
-    np.testing.assert_array_equal(centres_in(region, g), [True, False, False, False])
-    assert centres_in(region, np.zeros((0, 5))).shape == (0,)
 
 
 def test_rows_follow_each_constraint(tmp_path):

@@ -113,3 +113,31 @@ def test_grasp_detector_overfits_one_scene_to_grasp_accuracy_one(tmp_path, capsy
     s = json.loads((tmp_path / "ev" / "grasp_detector_summary.json").read_text())
     assert s["num_images"] == 1 and s["GA"] == 1.0, s
     assert s["num_candidates"] >= 5 and s["candidate_precision"] >= 0.8, s          # of 7 GT grasps
+    assert s["covered"] is not None and s["covered_correct"] <= s["covered"], s
+
+
+def test_instance_coverage_counts_candidates_centred_on_each_object():
+    """Hand-computed: three instances, two with grasps; candidates on the first (one of them
+    correct for it), none on the second; the third has no grasps and is not counted."""
+    import numpy as np
+    from eval.grasp_detector import evaluate, instance_coverage
+    from jaxtog.data.schema import Sample
+    masks = np.zeros((3, 20, 30), bool)
+    masks[0, 2:8, 2:12] = masks[1, 10:18, 2:12] = masks[2, 10:18, 20:28] = True
+    grasps = np.zeros((3, 2, 5), np.float32)
+    grasps[0, 0] = (6, 5, 8, 3, 0)
+    grasps[1, 0] = (7, 14, 8, 3, 0)
+    valid = np.array([[True, False], [True, False], [False, False]])
+    s = Sample(np.zeros((20, 30, 3), np.uint8), np.zeros((3, 4), np.float32), np.arange(3, dtype=np.int32),
+               ["a", "b", "c"], grasps, valid, masks=masks)
+    cands = np.array([[6.2, 5.1, 8, 3, 0.05],      # on instance 0, correct
+                      [3.0, 3.0, 8, 3, 1.5],       # on instance 0, turned 86 deg: wrong
+                      [24.0, 14.0, 8, 3, 0]])      # on instance 2 (no grasps)
+    assert instance_coverage(cands, s) == {"instances": 2, "covered": 1, "covered_correct": 1}
+    assert instance_coverage(cands[1:], s) == {"instances": 2, "covered": 1, "covered_correct": 0}
+    out = {"grasps": cands, "scores": np.array([0.9, 0.8, 0.7]), "num_valid": 3}
+    summary = evaluate(lambda image: out, [s])
+    assert summary["instances_with_grasps"] == 2 and summary["covered"] == 0.5 == summary["covered_correct"]
+    assert summary["GA"] == 1.0
+    no_masks = Sample(s.image, s.boxes, s.category_ids, s.category_names, grasps, valid)
+    assert evaluate(lambda image: out, [no_masks])["covered"] is None      # Cornell: no instance masks
