@@ -359,6 +359,16 @@ class OSTOG:
         h, w = image.shape[:2]
         times: dict[str, float] = {}
         det, times["segment"] = _timed(self.segment, image)
+        # A grasp detector that can be started without waiting (dispatch / fetch, as
+        # jaxtog.ostog_models' predictors) runs on the device while the host cuts and
+        # magnifies the segments; its "grasps" time is then its dispatch plus what is left
+        # to wait for after the embedding, and the embedding's wait includes the grasp
+        # detector's device time still queued before it. The outputs are the same.
+        pending, t_dispatch = None, 0.0
+        if callable(getattr(self.detect_grasps, "dispatch", None)) and callable(getattr(self.detect_grasps, "fetch", None)):
+            t = time.perf_counter()
+            pending = self.detect_grasps.dispatch(image)
+            t_dispatch = (time.perf_counter() - t) * 1e3
         t0 = time.perf_counter()
         n = int(det["num_valid"])
         scores = np.asarray(det["scores"], np.float32)[:n]
@@ -390,7 +400,11 @@ class OSTOG:
         if not np.isfinite(emb).all():
             raise FloatingPointError(f"the matcher returned non-finite embeddings for "
                                      f"{int((~np.isfinite(emb).all(1)).sum())} of {len(emb)} segments")
-        g, times["grasps"] = _timed(self.detect_grasps, image)
+        if pending is None:
+            g, times["grasps"] = _timed(self.detect_grasps, image)
+        else:
+            g, t_wait = _timed(self.detect_grasps.fetch, pending)
+            times["grasps"] = t_dispatch + t_wait
         ng = int(g["num_valid"])
         gs = np.asarray(g["scores"], np.float32)[:ng]
         ok = gs > self.grasp_threshold

@@ -82,12 +82,22 @@ class _Detector:
         return pred
 
     def __call__(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        return self.fetch(self.dispatch(image))
+
+    def dispatch(self, image: np.ndarray) -> dict[str, jax.Array]:
+        """Start the detection of ``image [H, W, 3] uint8`` and return without waiting (JAX
+        runs it asynchronously): the device arrays, for :meth:`fetch`. So a caller can let the
+        host work while the device detects (:meth:`jaxtog.OSTOG.analyse`)."""
         image = _check_image(image)
         h, w = image.shape[:2]
         fitted, scale = letterbox(image, self.image_size)
         det = self._detect(self.variables, fitted[None])
-        out = self._map(det, jnp.asarray([scale], jnp.float32), height=int(h), width=int(w), **self._map_kw)
-        out = {k: np.asarray(v)[0] for k, v in jax.device_get(out).items()}
+        return self._map(det, jnp.asarray([scale], jnp.float32), height=int(h), width=int(w), **self._map_kw)
+
+    @staticmethod
+    def fetch(pending: dict[str, jax.Array]) -> dict[str, np.ndarray]:
+        """Wait for a :meth:`dispatch` and bring its outputs to the host (``__call__``'s dict)."""
+        out = {k: np.asarray(v)[0] for k, v in jax.device_get(pending).items()}
         out["num_valid"] = int(out["num_valid"])
         return out
 

@@ -336,6 +336,49 @@ def test_bit_packed_segments_give_the_same_scene_and_answer(database):
               transfer=GeometricTransfer()).analyse(img)
 
 
+def test_a_grasp_detector_that_dispatches_runs_while_the_host_magnifies(database):
+    """A detector with dispatch / fetch (jaxtog.ostog_models' predictors) is started right after
+    the segments come back and collected after the embedding; the scene and answer are those
+    of the plain call."""
+    img, masks, parts = _scene()
+    order = []
+
+    class Logged(CountingEmbed):
+        def __call__(self, crops):
+            order.append("embed")
+            return super().__call__(crops)
+
+    class Dispatching(FakeGrasps):
+        def dispatch(self, image):
+            order.append("dispatch")
+            return {"image": image}
+
+        def fetch(self, pending):
+            order.append("fetch")
+            return FakeGrasps.__call__(self, pending["image"])
+
+        def __call__(self, image):
+            raise AssertionError("the pipeline should dispatch and fetch")
+
+    hc, cc = _centre(parts[0]["grasp"]), _centre(parts[0]["pound"])
+    g, sc = [(*hc, 20, 8, 0.0), (*cc, 20, 8, 0.0)], [0.8, 0.9]
+    seg = [masks[1], masks[0]], [0.97, 0.95]
+    answers = []
+    for grasps in (FakeGrasps(g, sc), Dispatching(g, sc)):
+        ostog = OSTOG(FakeSegmenter(*seg), Logged(), grasps, database, transfer=GeometricTransfer())
+        order.clear()
+        scene = ostog.analyse(img)
+        seen = list(order)
+        answers.append((scene, ostog.reason(scene, "hammer", "hammering"), seen))
+    (a, ra, oa), (b, rb, ob) = answers
+    assert oa == ["embed"] and ob == ["dispatch", "embed", "fetch"]
+    np.testing.assert_array_equal(b.candidates.grasps, a.candidates.grasps)
+    np.testing.assert_array_equal(b.candidates.scores, a.candidates.scores)
+    assert rb.status == ra.status == "ok"
+    np.testing.assert_array_equal(rb.grasp, ra.grasp)
+    assert b.timings_ms["grasps"] >= 0 and set(b.timings_ms) == set(a.timings_ms)
+
+
 def test_magnify_bench_times_both_contracts(database):
     """eval/bench_ostog_magnify.py on the test scene: bool and packed give the same crops
     (it checks) and every setting is timed."""
