@@ -27,9 +27,9 @@ goal of 95 %. Most of the gap is instances with no labelled grasp at all (715 of
 the label generator found no grasp the gripper can make in that pose), mainly tape rolls
 (ceiling 68.9 %) and boxes (83.7 %). The rest (501) is instances whose labelled grasps all
 centre outside the task region, mainly "NOT grasp" on tools whose labelled grasps are all on
-the handle (scissors, spatula, trowel, frying pan, mug, knife). 586 presentations of 7 pairs with an empty reference
-region were left out (a banana, box, can, fruit or tape roll is all ``grasp``: ``handover``;
-a bowl or cup is all ``contain``: ``pouring``).
+the handle (scissors, spatula, trowel, frying pan, mug, knife). 586 presentations of 7 pairs
+with an empty reference region were left out (a banana, box, can, fruit or tape roll is all
+``grasp``: ``handover``; a bowl or cup is all ``contain``: ``pouring``).
 """
 from __future__ import annotations
 

@@ -35,9 +35,10 @@ transfer; after ``--warmup`` calls, the median of ``--repeats`` calls of
 :meth:`~jaxtog.OSTOG.predict` per stage (each stage waited for with
 ``jax.block_until_ready``, except that since 2026-12-25 the grasp detector runs on the device
 while the host magnifies the segments: its row is its dispatch plus the wait left after the
-embedding, whose row then holds the grasp detector's queued device time; the reference embeddings and AffCorrs' reference encoding are
-cached per object after the first call, so ``reference`` is then ~0; the scene's side,
-AffCorrs' target encoding included, is recomputed every call).
+embedding, whose row then holds the grasp detector's queued device time; the reference
+embeddings and AffCorrs' reference encoding are cached per object after the first call, so
+``reference`` is then ~0; the scene's side, AffCorrs' target encoding included, is
+recomputed every call).
 """
 from __future__ import annotations
 

@@ -142,15 +142,14 @@ class OSTOGSource(GraspSource):
         self.hidden = 0
         # (object, task) pairs whose reference region is empty: no grasp can answer them
         # (jaxtog.database.task_answerable), so they are not presented; counted per image
-        empty = [(c, t) for c in db.objects for t in db.tasks
-                 if task_applies(db, c, t) and not task_answerable(db, c, t)]
+        applies = [(c, t) for c in db.objects for t in db.tasks if task_applies(db, c, t)]
+        empty = {(c, t) for c, t in applies if not task_answerable(db, c, t)}
         self.unanswerable = 0
         for img in images:
             cats, hidden = visible_categories(img, MIN_VISIBLE)
             self.hidden += sum(c in db.objects for c in hidden)
             self.unanswerable += sum(c in cats for c, _ in empty)
-            todo += [(img, c, t) for c in db.objects if c in cats for t in db.tasks
-                     if task_applies(db, c, t) and (c, t) not in empty]
+            todo += [(img, c, t) for c, t in applies if c in cats and (c, t) not in empty]
         if n and len(todo) > n:
             todo = [todo[i] for i in np.sort(rng.choice(len(todo), n, replace=False))]
         reqs: list[td.TrialRequest] = []
