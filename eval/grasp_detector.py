@@ -3,7 +3,7 @@
 ::
 
     python -m eval.grasp_detector --workdir runs/grasp_detector [--data DIR] [--format auto|ocid|cornell]
-        [--split NAME] [--max-images N] [--out DIR]
+        [--split NAME] [--max-images N] [--candidate-score class|grasp] [--out DIR]
 
 Protocol: the validation images of the dataset the run trained on (``--data``
 overrides): an OCID-grasp layout's ``data_split`` validation file (or ``--split``), or
@@ -129,7 +129,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--split", help="OCID layout: data_split file (default: validation_0 or the only validation*.txt)")
     ap.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
     ap.add_argument("--max-images", type=int)
-    ap.add_argument("--out", help="folder for grasp_detector_summary.json")
+    ap.add_argument("--candidate-score", choices=("class", "grasp"), default=None,
+                    help="class (the run's default, OS-TOG's): each angle's softmax score; grasp (an option): one "
+                         "candidate per RoI at its best angle, scored 1 - P(invalid)")
+    ap.add_argument("--out", help="folder for grasp_detector_summary.json (grasp_detector_summary_grasp.json "
+                                  "with --candidate-score grasp)")
     args = ap.parse_args(argv)
     from train import grasp_detector as tg
     from train.detection import dataset
@@ -144,13 +148,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         fmt = ds.get("format", "auto")
         fmt = detect_format(root) if fmt == "auto" else fmt
         reader, desc = dataset(tg.GRASP_DETECTOR, {**ds, "format": fmt}, Path(root), "validation", args.split)
-        pred = GraspDetectorPredictor.from_workdir(args.workdir, args.step)
+        pred = GraspDetectorPredictor.from_workdir(
+            args.workdir, args.step,
+            config_overrides={"candidate_score": args.candidate_score} if args.candidate_score else None)
     except USER_ERRORS as e:
         return cli.report_user_error(e)
     print(f"grasp detector {args.workdir} (step {pred.step}) on {desc}")
     summary = evaluate(pred, reader, args.max_images, log_every=100)
-    summary.update(workdir=str(args.workdir), step=pred.step, data=desc, format=fmt)
-    report(summary, "grasp detection", table_rows(summary, fmt), args.out, "grasp_detector_summary")
+    score = pred.config.candidate_score
+    summary.update(workdir=str(args.workdir), step=pred.step, data=desc, format=fmt, candidate_score=score)
+    report(summary, f"grasp detection (candidate score: {score})", table_rows(summary, fmt), args.out,
+           "grasp_detector_summary" + ("" if score == "class" else f"_{score}"))
     return 0
 
 

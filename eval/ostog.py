@@ -153,6 +153,9 @@ def add_model_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
                     help="AffCorrsConfig override (as eval.umd_i --set)")
     ap.add_argument("--segment-threshold", type=float, default=None, help="default 0.9 (OS-TOG)")
     ap.add_argument("--grasp-threshold", type=float, default=None, help="default 0.5 (OS-TOG)")
+    ap.add_argument("--grasp-candidate-score", choices=("class", "grasp"), default=None,
+                    help="class (default, OS-TOG's): each angle's softmax score; grasp (an option): one "
+                         "candidate per RoI at its best angle, scored 1 - P(invalid)")
     ap.add_argument("--max-match-distance", type=float, default=None,
                     help="nearest segment farther than this from the reference: no match")
     ap.add_argument("--max-segments", type=int, default=16)
@@ -178,7 +181,8 @@ def build_ostog(args: argparse.Namespace, database):
         max_match_distance=args.max_match_distance, max_segments=args.max_segments,
         match_rotations=bool(getattr(args, "match_rotations", False)),
         flip_search=bool(getattr(args, "flip_search", False)),
-        transfer_rotation_search=bool(getattr(args, "transfer_rotation_search", False)))
+        transfer_rotation_search=bool(getattr(args, "transfer_rotation_search", False)),
+        grasp_candidate_score=getattr(args, "grasp_candidate_score", None))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,7 +23,8 @@ counted; before, it was presented and could only fail "in region". The pipeline
 ``RUN/matcher``, ``RUN/grasp_detector``, or names them in ``RUN/ostog.json``
 (``{"segmenter": ..., "matcher": ..., "grasp_detector": ..., "extractor": "classical",
 "affcorrs_preset": ..., "segment_threshold": 0.9, "grasp_threshold": 0.5,
-"max_match_distance": null, "match_rotations": false, "flip_search": false}``, paths relative to RUN); ``--score-threshold`` overrides
+"max_match_distance": null, "match_rotations": false, "flip_search": false,
+"grasp_candidate_score": "class"}``, paths relative to RUN); ``--score-threshold`` overrides
 the segment threshold. The database is the dataset's ``reference/database.json``.
 
 Importing this module registers the source in :data:`eval.sim_sources.GRASP_SOURCES`
@@ -58,6 +59,9 @@ def run_settings(run: str | Path) -> dict:
         for key in ("extractor", "affcorrs_preset"):
             if key in settings:
                 jv.text(settings[key], "", key=key)
+        if settings.get("grasp_candidate_score") not in (None, "class", "grasp"):
+            raise DatasetError(f"{spec}: grasp_candidate_score must be \"class\" or \"grasp\", "
+                               f"got {settings['grasp_candidate_score']!r}")
         for key in ("segment_threshold", "grasp_threshold"):
             if settings.get(key) is not None:
                 jv.number(settings[key], "", 0.0, 1.0, key=key)
@@ -126,7 +130,8 @@ class OSTOGSource(GraspSource):
                 segment_threshold=(self.args.score_threshold if getattr(self.args, "score_threshold", None) is not None
                                    else s.get("segment_threshold")),
                 grasp_threshold=s.get("grasp_threshold"), max_match_distance=s.get("max_match_distance"),
-                match_rotations=s.get("match_rotations", False), flip_search=s.get("flip_search", False))
+                match_rotations=s.get("match_rotations", False), flip_search=s.get("flip_search", False),
+                grasp_candidate_score=s.get("grasp_candidate_score"))
             self.ostog = build_ostog(ns, load_database(root / "reference" / "database.json"))
         return self.ostog
 

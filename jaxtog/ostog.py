@@ -335,14 +335,19 @@ class OSTOG:
                       database: Database | str | Path, extractor: Any = "classical", **kw) -> "OSTOG":
         """The trained sub-models of three training workdirs (:mod:`jaxtog.ostog_models`);
         ``kw`` as in ``__init__``. The detectors' own score cuts are set to the pipeline's
-        thresholds, so no candidate above them is lost inside the model."""
+        thresholds, so no candidate above them is lost inside the model. ``grasp_candidate_score``
+        (kw, default the workdir's, "class"): the grasp detector's candidate scoring
+        (:class:`~jaxtog.models.grasp_rcnn.GraspRCNNConfig`'s ``candidate_score``; "grasp" is an
+        option, not OS-TOG's)."""
         from jaxtog.ostog_models import GraspDetectorPredictor, MatcherEmbedder, SegmenterPredictor
+        score = kw.pop("grasp_candidate_score", None)
         emb = MatcherEmbedder.from_workdir(matcher)
         # packed: the pipeline unpacks only the <= max_segments masks it keeps
         seg = SegmenterPredictor.from_workdir(segmenter, score_threshold=kw.get("segment_threshold", SEGMENT_THRESHOLD),
                                               pack_masks=True)
         grasps = GraspDetectorPredictor.from_workdir(grasp_detector,
-                                                     score_threshold=kw.get("grasp_threshold", GRASP_THRESHOLD))
+                                                     score_threshold=kw.get("grasp_threshold", GRASP_THRESHOLD),
+                                                     config_overrides={"candidate_score": score} if score else None)
         return cls(seg, emb, grasps, database, extractor, embed_reference=emb.embed_references, **kw)
 
     # ------------------------------------------------------------------ names

@@ -29,6 +29,7 @@ A workdir's ``config.json`` needs a ``model`` section of the model config's fiel
 """
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from pathlib import Path
 from typing import Any, Mapping
@@ -68,14 +69,21 @@ class _Detector:
 
     @classmethod
     def from_workdir(cls, workdir: str | Path, step: int | None = None, score_threshold: float | None = None,
-                     **kw):
+                     config_overrides: dict[str, Any] | None = None, **kw):
         """Config + checkpoint ``step`` (default latest) of a workdir; ``score_threshold``
         replaces the config's ``detection_score_threshold`` (the model's own cut, inside
-        ``detect``); ``kw`` go to the constructor."""
+        ``detect``); ``config_overrides`` other inference-time fields of the model config
+        (e.g. the grasp detector's ``candidate_score``), checked as the config is; ``kw`` go to
+        the constructor."""
         model_cls, config_cls = cls.model_classes()
         config = model_config_from(read_config(workdir), str(Path(workdir) / "config.json"), config_cls)
         if score_threshold is not None:
             config = config.replace(detection_score_threshold=float(score_threshold))
+        if config_overrides:
+            unknown = sorted(set(config_overrides) - {f.name for f in dataclasses.fields(config)})
+            if unknown:
+                raise ValueError(f"{workdir}: unknown {config_cls.__name__} field(s) {', '.join(unknown)}")
+            config = config.replace(**config_overrides)
         variables, step = restore_variables(workdir, step)
         pred = cls(model_cls(config), variables, **kw)
         pred.workdir, pred.step = Path(workdir), step

@@ -13,8 +13,8 @@ import pytest
 from jaxtog.metrics.grasp import grasp_match_matrix, grasp_success
 from jaxtog.models.detector import TwoStageDetector, compile_once
 from jaxtog.models.grasp_rcnn import (GraspRCNN, GraspRCNNConfig, bins_to_theta, boxes_and_bins_to_grasps,
-                                      dummy_grasp_batch, grasps_to_boxes_and_bins, init_grasp_rcnn_variables,
-                                      theta_to_bins, tiny_grasp_rcnn_config)
+                                      dummy_grasp_batch, grasp_score_logits, grasps_to_boxes_and_bins,
+                                      init_grasp_rcnn_variables, theta_to_bins, tiny_grasp_rcnn_config)
 
 DEG = math.pi / 180
 
@@ -65,6 +65,20 @@ def test_config_checks():
         GraspRCNNConfig(loss_weights={"mask": 1.0})
     assert GraspRCNNConfig(angle_bins=6, num_classes=7).num_classes == 7
     assert issubclass(GraspRCNN, TwoStageDetector)
+    assert cfg.candidate_score == "class"
+    with pytest.raises(ValueError, match="candidate_score must be one of \\('class', 'grasp'\\), got 'best'"):
+        GraspRCNNConfig(candidate_score="best")
+
+
+def test_grasp_score_puts_the_grasp_probability_on_the_best_angle():
+    """A sphere-like RoI: invalid 0.1 and four angles at 0.225 each (none passes 0.5 as
+    OS-TOG scores it); "grasp" scoring gives 0.9 on the first of them and 0 elsewhere."""
+    p = np.array([[0.1, 0.0, 0.225, 0.225, 0.225, 0.225], [0.7, 0.05, 0.05, 0.1, 0.05, 0.05]])
+    logits = jnp.log(jnp.asarray(p))
+    q = np.asarray(jax.nn.softmax(grasp_score_logits(logits), axis=-1))
+    np.testing.assert_allclose(q[0], [0.1, 0, 0.9, 0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(q[1], [0.7, 0, 0, 0.3, 0, 0], atol=1e-6)
+    assert grasp_score_logits(logits.astype(jnp.bfloat16)).dtype == jnp.float32
 
 
 # ------------------------------------------------------------------ assembly

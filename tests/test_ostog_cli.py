@@ -92,4 +92,24 @@ def test_detector_workdirs_take_the_pipeline_threshold(scene_and_models):
     _, _, wds, _ = scene_and_models
     assert SegmenterPredictor.from_workdir(wds["segmenter"]).config.detection_score_threshold == 0.0
     p = GraspDetectorPredictor.from_workdir(wds["grasp"], score_threshold=0.7)
-    assert p.config.detection_score_threshold == 0.7 and p.step == 0
+    assert p.config.detection_score_threshold == 0.7 and p.step == 0 and p.config.candidate_score == "class"
+
+
+def test_the_grasp_candidate_score_option_reaches_the_detector(scene_and_models):
+    """--grasp-candidate-score grasp: the same weights, one candidate per RoI at its best angle,
+    each scored 1 - P(invalid) >= any of its angle scores."""
+    from eval.ostog import add_model_args, build_ostog
+    import argparse
+    from jaxtog.ostog_models import GraspDetectorPredictor
+    data, image, wds, _ = scene_and_models
+    ap = argparse.ArgumentParser()
+    add_model_args(ap)
+    models = ["--segmenter", wds["segmenter"], "--matcher", wds["matcher"], "--grasp-detector", wds["grasp"]]
+    args = ap.parse_args(models + ["--grasp-candidate-score", "grasp", "--grasp-threshold", "0"])
+    ostog = build_ostog(args, data / "reference" / "database.json")
+    assert ostog.detect_grasps.config.candidate_score == "grasp"
+    img = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+    per_angle = GraspDetectorPredictor.from_workdir(wds["grasp"], score_threshold=0.0)(img)
+    per_roi = ostog.detect_grasps(img)
+    assert per_roi["num_valid"] >= 1 and per_angle["num_valid"] >= 1
+    assert per_roi["scores"][0] >= per_angle["scores"][0] - 1e-6

@@ -261,3 +261,8 @@ def test_run_settings_read_the_pipeline_switches_and_refuse_non_booleans(tmp_pat
     (tmp_path / "ostog.json").write_text(json.dumps({**base, "flip_search": "yes"}))
     with pytest.raises(DatasetError, match="flip_search must be true or false, got 'yes'"):
         run_settings(tmp_path)
+    (tmp_path / "ostog.json").write_text(json.dumps({**base, "grasp_candidate_score": "grasp"}))
+    assert run_settings(tmp_path)["grasp_candidate_score"] == "grasp"
+    (tmp_path / "ostog.json").write_text(json.dumps({**base, "grasp_candidate_score": "best"}))
+    with pytest.raises(DatasetError, match="grasp_candidate_score must be \"class\" or \"grasp\", got 'best'"):
+        run_settings(tmp_path)

@@ -114,6 +114,17 @@ def test_grasp_detector_overfits_one_scene_to_grasp_accuracy_one(tmp_path, capsy
     assert s["num_images"] == 1 and s["GA"] == 1.0, s
     assert s["num_candidates"] >= 5 and s["candidate_precision"] >= 0.8, s          # of 7 GT grasps
     assert s["covered"] is not None and s["covered_correct"] <= s["covered"], s
+    # the same weights, one candidate per RoI scored 1 - P(invalid) (an option)
+    assert eg.main(["--workdir", str(wd), "--candidate-score", "grasp", "--out", str(tmp_path / "ev")]) == 0
+    assert "candidate score: grasp" in capsys.readouterr().out
+    s2 = json.loads((tmp_path / "ev" / "grasp_detector_summary_grasp.json").read_text())
+    assert s2["candidate_score"] == "grasp" and s["candidate_score"] == "class"
+    assert s2["GA"] == 1.0 and s2["num_candidates"] >= 3, s2
+    from jaxtog.ostog_models import GraspDetectorPredictor
+    with pytest.raises(ValueError, match="unknown GraspRCNNConfig field\\(s\\) nope"):
+        GraspDetectorPredictor.from_workdir(wd, config_overrides={"nope": 1})
+    with pytest.raises(ValueError, match="candidate_score must be one of"):
+        GraspDetectorPredictor.from_workdir(wd, config_overrides={"candidate_score": "best"})
 
 
 def test_instance_coverage_counts_candidates_centred_on_each_object():

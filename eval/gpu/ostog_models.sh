@@ -9,6 +9,8 @@
 # `default` configs (ResNet-50-FPN, 480x640, bf16, batch 16), a 4000-step schedule (the
 # time budget stops it first; the schedule's decay then never happens: say so when
 # reporting), 200 evaluation images. Logs and summary JSONs go to $OUT (or ./gpu_out).
+# The grasp detector is also evaluated with --candidate-score grasp (the same weights, one
+# candidate per RoI scored 1 - P(invalid); an option, not OS-TOG's scoring).
 # FAMILIES (default "segmenter grasp_detector"): train and evaluate only these, e.g. one per
 # call where machines are often taken back mid-call (the dataset is rendered once per machine).
 set -uo pipefail
@@ -45,6 +47,9 @@ if rows:
 EOF
   stamp "$FAMILY trained ($S s budget)"
   python -m eval.$FAMILY --workdir "$WD" --max-images "$NEVAL" --out "$OUT" 2>&1 | quiet | tail -6
+  # the same weights with one candidate per RoI scored 1 - P(invalid): an option, not OS-TOG's
+  [ "$FAMILY" = grasp_detector ] && python -m eval.grasp_detector --workdir "$WD" --max-images "$NEVAL" \
+      --candidate-score grasp --out "$OUT" 2>&1 | quiet | tail -6
   stamp "$FAMILY evaluated"
 done
 echo
@@ -55,13 +60,17 @@ from pathlib import Path
 out = Path(sys.argv[1])
 read = lambda n: json.loads((out / n).read_text()) if (out / n).exists() else None
 s, g = read("segmenter_summary.json"), read("grasp_detector_summary.json")
+g2 = read("grasp_detector_summary_grasp.json")
 print(f"{'':28s} {'ours':>8s}   paper (OCID / Cornell)")
 if s:
     print(f"{'segmentation IoU (matched)':28s} {100 * s['mask_iou']:7.1f} %   93.0 %   "
           f"[{100 * s['recall']:.1f} % of {s['num_instances']} GT matched, {100 * s['precision']:.1f} % of detections]")
     print(f"{'segmentation mask AP':28s} {100 * s['mask_AP']:7.1f}     -        [AP50 {100 * s['mask_AP50']:.1f}]")
-if g:
-    print(f"{'grasp detector GA':28s} {100 * g['GA']:7.1f} %   98.1 / 96.6 %   "
-          f"[{100 * g['candidate_precision']:.1f} % of {g['num_candidates']} candidates correct]")
+for name, x in (("grasp detector GA", g), ("  option: score 1-P(invalid)", g2)):
+    if x:
+        cover = (f"; {100 * x['covered']:.1f} % of {x['instances_with_grasps']} instances with a candidate, "
+                 f"{100 * x['covered_correct']:.1f} % a correct one") if x.get("covered") is not None else ""
+        print(f"{name:28s} {100 * x['GA']:7.1f} %   98.1 / 96.6 %   "
+              f"[{100 * x['candidate_precision']:.1f} % of {x['num_candidates']} candidates correct{cover}]")
 EOF
 stamp done

@@ -23,6 +23,8 @@
 # GRASP_THRESHOLD (default 0.5, OS-TOG's): grasp candidates kept above it, in Table V's speed
 # run and Table VI; any other value is an ablation (2026-12-24, H100: 119 of 182 matched
 # presentations had no candidate > 0.5 in the task region).
+# GRASP_SCORE (default class, OS-TOG's): grasp; the grasp detector's candidates one per RoI at
+# its best angle, scored 1 - P(invalid) (an option; the same weights).
 # FLIP_SEARCH=1: the transfer also tries the mirrored reference (an option, off in OS-TOG;
 # on ground-truth segments it added +0.018 / +0.013 IoU intra / inter, README).
 # MATCHER_CONFIG (default resnet50): the config of a matcher trained here. A CPU dry run
@@ -61,17 +63,18 @@ if [ ! -f "$MATCHER_WD/config.json" ]; then
       --set train.max_train_seconds=$MSEC --no-progress 2>&1 | quiet | tail -12
   stamp "matcher trained here (${MSEC} s)"
 fi
-echo "sub-models: segmenter $SEG_WD, grasp detector $GRASP_WD, matcher $MATCHER_WD; segment threshold $SEG; grasp threshold ${GRASP_THRESHOLD:-0.5}; AffCorrs $PRESET"
+echo "sub-models: segmenter $SEG_WD, grasp detector $GRASP_WD, matcher $MATCHER_WD; segment threshold $SEG; grasp threshold ${GRASP_THRESHOLD:-0.5}; AffCorrs $PRESET; grasp candidate score ${GRASP_SCORE:-class}"
 GT=${GRASP_THRESHOLD:-0.5}
-MODELS="--segmenter $SEG_WD --matcher $MATCHER_WD --grasp-detector $GRASP_WD --segment-threshold $SEG --grasp-threshold $GT --affcorrs-preset $PRESET${FLIP_SEARCH:+ --flip-search}"
+GS=${GRASP_SCORE:-class}
+MODELS="--segmenter $SEG_WD --matcher $MATCHER_WD --grasp-detector $GRASP_WD --segment-threshold $SEG --grasp-threshold $GT --grasp-candidate-score $GS --affcorrs-preset $PRESET${FLIP_SEARCH:+ --flip-search}"
 python -m eval.ostog_tables --data "$DATA" $MODELS --images "$IMAGES" --inter-refs 2 --speed \
     --max-seconds "${TABLE_V_SECONDS:-150}" \
     --out "$OUT/ostog_table_v.json" 2>&1 | quiet | tail -30
 stamp "table V + speed"
 RUN=/tmp/runs/ostog_run; mkdir -p "$RUN"
 FLIP=false; [ -n "${FLIP_SEARCH:-}" ] && FLIP=true
-printf '{"segmenter": "%s", "matcher": "%s", "grasp_detector": "%s", "affcorrs_preset": "%s", "grasp_threshold": %s, "flip_search": %s}\n' \
-    "$SEG_WD" "$MATCHER_WD" "$GRASP_WD" "$PRESET" "$GT" "$FLIP" > "$RUN/ostog.json"
+printf '{"segmenter": "%s", "matcher": "%s", "grasp_detector": "%s", "affcorrs_preset": "%s", "grasp_threshold": %s, "flip_search": %s, "grasp_candidate_score": "%s"}\n' \
+    "$SEG_WD" "$MATCHER_WD" "$GRASP_WD" "$PRESET" "$GT" "$FLIP" "$GS" > "$RUN/ostog.json"
 python -m eval.sim_trials --grasps ostog --workdir "$RUN" --score-threshold "$SEG" --data "$DATA" \
     --trials "$PRES" --cpu-procs 16 --cross-check 64 --out "$OUT/ostog_sim" 2>&1 | quiet | tail -45
 stamp "table VI"

@@ -34,6 +34,7 @@ from jaxtog.geometry import _xp, wrap_angle
 from jaxtog.models.detector import DetectorConfig, TwoStageDetector, init_detector_variables, multiclass_detections
 
 NUM_ANGLE_BINS = 12
+CANDIDATE_SCORES = ("class", "grasp")
 _BIN_EPS = 1e-5   # fraction of a bin: an angle on a bin edge goes to the upper bin in float32 and float64
 
 
@@ -74,6 +75,19 @@ def boxes_and_bins_to_grasps(boxes: Any, classes: Any, num_bins: int = NUM_ANGLE
     return xp.stack([boxes[..., 0] + w / 2, boxes[..., 1] + h / 2, w, h, t], axis=-1)
 
 
+def grasp_score_logits(cls_logits: jax.Array) -> jax.Array:
+    """``[..., K]`` class logits -> logits whose softmax puts ``1 - P(invalid)`` on the RoI's
+    most likely angle class, ``P(invalid)`` on class 0 and nothing on the other angles
+    (``candidate_score="grasp"``): one candidate per RoI, scored by how likely it is a grasp
+    at all, through the same detection selection as the per-angle scores."""
+    p = jax.nn.softmax(cls_logits.astype(jnp.float32), axis=-1)
+    best = jnp.argmax(p[..., 1:], axis=-1) + 1
+    k = cls_logits.shape[-1]
+    q = (jax.nn.one_hot(best, k, dtype=jnp.float32) * (1.0 - p[..., :1])
+         + jax.nn.one_hot(0, k, dtype=jnp.float32) * p[..., :1])
+    return jnp.log(jnp.maximum(q, 1e-30))
+
+
 # ============================================================================ config + model
 @dataclasses.dataclass(frozen=True)
 class GraspRCNNConfig(DetectorConfig):
@@ -86,9 +100,16 @@ class GraspRCNNConfig(DetectorConfig):
     num_classes: int = NUM_ANGLE_BINS + 1                  # 0 invalid / background, then the bins
     detection_pre_nms_topk: int = 1000                     # (RoI, class) candidates into the NMS
     detection_score_threshold: float = 0.5                 # OS-TOG's grasp candidates
+    # "class": every (RoI, angle) with its softmax score (OS-TOG, torchvision); "grasp": one
+    # candidate per RoI at its most likely angle, scored 1 - P(invalid). An inference-time
+    # option (the same weights): where the labels hold many angles at one place (a sphere),
+    # the angle classes share the probability and none may pass 0.5 (README, OS-TOG).
+    candidate_score: str = "class"
 
     def checks(self):
         return super().checks() + [
+            (self.candidate_score in CANDIDATE_SCORES,
+             f"candidate_score must be one of {CANDIDATE_SCORES}, got {self.candidate_score!r}"),
             (self.angle_bins >= 1, f"angle_bins must be >= 1, got {self.angle_bins}"),
             (self.num_classes == self.angle_bins + 1,
              f"num_classes must be angle_bins + 1 = {self.angle_bins + 1} (class 0 is invalid), got {self.num_classes}"),
@@ -131,6 +152,8 @@ class GraspRCNN(TwoStageDetector):
 
     def select_detections(self, cls_logits, box_deltas, proposals, pvalid, image_hw, threshold):
         c = self.config
+        if c.candidate_score == "grasp":
+            cls_logits = grasp_score_logits(cls_logits)
         boxes, scores, classes, valid = multiclass_detections(
             cls_logits, box_deltas, proposals, pvalid, image_hw, c.box_weights, c.detection_nms_iou, threshold,
             c.max_detections, c.detection_pre_nms_topk, c.nms_impl)
