@@ -30,6 +30,15 @@ centre outside the task region, mainly "NOT grasp" on tools whose labelled grasp
 the handle (scissors, spatula, trowel, frying pan, mug, knife). 586 presentations of 7 pairs
 with an empty reference region were left out (a banana, box, can, fruit or tape roll is all
 ``grasp``: ``handover``; a bowl or cup is all ``contain``: ``pouring``).
+
+It also reports, per object, the instances on which OS-TOG's angle classes can pass 0.5 at
+all (:func:`angle_majority`). A grasp's detector box does not depend on its angle, so where
+the labels put many angles on one box (a sphere, a bowl seen from above), a detector that
+learns them spreads the probability over the angles. On the same test set only 34 of 71 fruit
+instances, 73 of 93 bowls and 67 of 76 cups have a labelled box with one angle over half of
+the labels on it, against every instance of 18 of the 24 objects. The grasp detector's
+``candidate_score="grasp"`` option (one candidate per RoI, scored 1 - P(invalid)) is the
+lever for it.
 """
 from __future__ import annotations
 
@@ -78,6 +87,24 @@ def image_rows(truth: SceneTruth, grasps: np.ndarray, grasp_ids: np.ndarray, db:
     return rows
 
 
+def angle_majority(grasps: np.ndarray, min_iou: float = 0.5) -> float:
+    """How much of one angle class the labels let a RoI hold: over the labelled grasps
+    ``[G, 5]`` of one instance, the largest share that one angle bin takes among the grasps
+    whose detector box (:func:`~jaxtog.models.grasp_rcnn.grasps_to_boxes_and_bins`) overlaps a
+    labelled box by IoU >= ``min_iou`` (the RoI positive threshold). Where it is <= 0.5 (a
+    sphere: grasps of every angle on one box), a detector that learns the labels' angle
+    frequencies scores no angle above OS-TOG's 0.5. 0 without grasps."""
+    from jaxtog.geometry import box_iou
+    from jaxtog.models.grasp_rcnn import grasps_to_boxes_and_bins
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    if not len(g):
+        return 0.0
+    boxes, bins = grasps_to_boxes_and_bins(g)
+    near = box_iou(boxes, boxes) >= min_iou                      # [G, G], the diagonal included
+    counts = np.stack([np.bincount(bins[row], minlength=int(bins.max()) + 1) for row in near])
+    return float((counts.max(1) / near.sum(1)).max())
+
+
 def tally(rows: Sequence[dict], key: str) -> dict[str, dict[str, int]]:
     """``{rows[key]: {count: n}}`` over :data:`COUNTS`."""
     out: dict[str, dict[str, int]] = {}
@@ -102,12 +129,19 @@ def ceiling(data: str | Path, split: str | None = None, images: int | None = Non
         raise DatasetError(f"{root}: no images (split {split or 'all images'})")
     skips = SkipCounter()
     rows = []
+    angles: dict[str, list[int]] = {}     # category -> [instances with grasps, one angle > 0.5]
     for img in recs:
         truth = SceneTruth.load(img)
         grasps, meta = td.read_labels(img, skips)
         ids = np.array([int(m["instance_id"]) for m in meta], np.int64)
         for r in image_rows(truth, grasps, ids, db):
             rows.append({"image": img.key, **r})
+        for k, i in enumerate(truth.ids):
+            g = grasps[ids == i]
+            if len(g) and truth.categories[k] in db.objects:
+                a = angles.setdefault(truth.categories[k], [0, 0])
+                a[0] += 1
+                a[1] += angle_majority(g) > 0.5
     if not rows:
         raise DatasetError(f"{root}: no presentation (no database object with {MIN_VISIBLE} visible pixels)")
     asked = [r for r in rows if r["answerable"]]
@@ -116,6 +150,7 @@ def ceiling(data: str | Path, split: str | None = None, images: int | None = Non
             "unanswerable": {f"{o} / {t}": n for (o, t), n in
                              Counter((r["object"], r["task"]) for r in rows if not r["answerable"]).items()},
             "per_object": tally(asked, "object"), "per_kind": total,
+            "angle_majority": {c: {"instances": n, "one_angle_over_half": k} for c, (n, k) in sorted(angles.items())},
             "total": {c: sum(d[c] for d in total.values()) for c in COUNTS}, "skipped_labels": skips.report()}
 
 
@@ -141,6 +176,13 @@ def format_table(result: dict) -> str:
     gone = result["unanswerable"]
     out.append(f"  left out, the reference region empty (as Table VI does): {sum(gone.values())} "
                f"({', '.join(f'{k} {n}' for k, n in gone.items()) or 'none'})")
+    low = {c: d for c, d in result["angle_majority"].items() if d["one_angle_over_half"] < d["instances"]}
+    out.append("  instances where some labelled box has one angle bin over half of the labels on it (else no "
+               "angle can score > 0.5 for a detector that learns the labels): "
+               + (", ".join(f"{c} {d['one_angle_over_half']}/{d['instances']}" for c, d in
+                            sorted(low.items(), key=lambda kv: kv[1]["one_angle_over_half"] / kv[1]["instances"]))
+                  or "all") + (f"; every instance of the other {len(result['angle_majority']) - len(low)} objects"
+                               if low else ""))
     out.append(f"  labels: {result['skipped_labels']}")
     return "\n".join(out)
 

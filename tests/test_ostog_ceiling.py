@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from eval.ostog_ceiling import image_rows, main, tally
+from eval.ostog_ceiling import angle_majority, image_rows, main, tally
 from eval.ostog_tables import SceneTruth
 from jaxtog.affordances import affordance_id
 from jaxtog.database import load_database
@@ -58,6 +58,18 @@ def test_rows_follow_each_constraint(tmp_path):
     assert not [r for r in image_rows(truth, grasps, ids, db, min_pixels=100) if r["object"] == "hammer"]
 
 
+def test_angle_majority_by_hand():
+    import math
+    sphere = [(50, 50, 30, 10, t) for t in (-1.4, -0.7, 0.0, 0.7)]          # 4 bins on one box
+    assert angle_majority(np.array(sphere)) == 0.25
+    assert angle_majority(np.array(sphere[:2] + [(50, 50, 30, 10, -0.7)])) == 2 / 3
+    bar = [(x, 40, 26, 10, -math.pi / 2) for x in (30, 34, 38)]                # one bin, overlapping boxes
+    assert angle_majority(np.array(bar)) == 1.0
+    # a box far from the sphere keeps its own angle: the best box decides
+    assert angle_majority(np.array(sphere + [(200, 50, 30, 10, 0.0)])) == 1.0
+    assert angle_majority(np.zeros((0, 5))) == 0.0
+
+
 def test_a_pair_with_an_empty_reference_region_is_marked_unanswerable(tmp_path):
     db = _db(tmp_path, box_all_grasp=True)
     rows = {(r["object"], r["task"]): r for r in image_rows(_scene(), np.zeros((0, 5)), np.zeros(0, int), db,
@@ -81,6 +93,8 @@ def test_command_on_a_rendered_scene(tmp_path, capsys):
     assert r["unanswerable"] == {"bowl / pouring": 2}
     asked = [x for x in r["rows"] if x["answerable"]]
     assert len(asked) == tot["presentations"]
+    assert all(0 <= d["one_angle_over_half"] <= d["instances"] for d in r["angle_majority"].values())
+    assert "one angle bin over half" in text
 
 
 def test_bad_input_is_a_clear_error(tmp_path, capsys):
