@@ -24,7 +24,8 @@
 # run and Table VI; any other value is an ablation (2026-12-24, H100: 119 of 182 matched
 # presentations had no candidate > 0.5 in the task region).
 # GRASP_SCORE (default class, OS-TOG's): grasp; the grasp detector's candidates one per RoI at
-# its best angle, scored 1 - P(invalid) (an option; the same weights).
+# its best angle, scored 1 - P(invalid) (an option; the same weights). TABLE_V=0 skips Table V
+# and the speed split (e.g. a second call that only re-runs Table VI with GRASP_SCORE=grasp).
 # FLIP_SEARCH=1: the transfer also tries the mirrored reference (an option, off in OS-TOG;
 # on ground-truth segments it added +0.018 / +0.013 IoU intra / inter, README).
 # MATCHER_CONFIG (default resnet50): the config of a matcher trained here. A CPU dry run
@@ -67,10 +68,12 @@ echo "sub-models: segmenter $SEG_WD, grasp detector $GRASP_WD, matcher $MATCHER_
 GT=${GRASP_THRESHOLD:-0.5}
 GS=${GRASP_SCORE:-class}
 MODELS="--segmenter $SEG_WD --matcher $MATCHER_WD --grasp-detector $GRASP_WD --segment-threshold $SEG --grasp-threshold $GT --grasp-candidate-score $GS --affcorrs-preset $PRESET${FLIP_SEARCH:+ --flip-search}"
-python -m eval.ostog_tables --data "$DATA" $MODELS --images "$IMAGES" --inter-refs 2 --speed \
-    --max-seconds "${TABLE_V_SECONDS:-150}" \
-    --out "$OUT/ostog_table_v.json" 2>&1 | quiet | tail -30
-stamp "table V + speed"
+if [ "${TABLE_V:-1}" != 0 ]; then
+  python -m eval.ostog_tables --data "$DATA" $MODELS --images "$IMAGES" --inter-refs 2 --speed \
+      --max-seconds "${TABLE_V_SECONDS:-150}" \
+      --out "$OUT/ostog_table_v.json" 2>&1 | quiet | tail -30
+  stamp "table V + speed"
+fi
 RUN=/tmp/runs/ostog_run; mkdir -p "$RUN"
 FLIP=false; [ -n "${FLIP_SEARCH:-}" ] && FLIP=true
 printf '{"segmenter": "%s", "matcher": "%s", "grasp_detector": "%s", "affcorrs_preset": "%s", "grasp_threshold": %s, "flip_search": %s, "grasp_candidate_score": "%s"}\n' \
