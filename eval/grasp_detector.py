@@ -43,6 +43,7 @@ from jaxtog import cli
 from jaxtog.data.detection_batches import FORMATS
 from jaxtog.geometry import grasp_centres_in
 from jaxtog.metrics.grasp import grasp_success
+from jaxtog.models.grasp_rcnn import CANDIDATE_SCORES
 from jaxtog.ostog_models import GraspDetectorPredictor
 
 PAPER = {"ocid": 98.1, "cornell": 96.6}          # OS-TOG Table III, GA %
@@ -129,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--split", help="OCID layout: data_split file (default: validation_0 or the only validation*.txt)")
     ap.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
     ap.add_argument("--max-images", type=int)
-    ap.add_argument("--candidate-score", choices=("class", "grasp"), default=None,
+    ap.add_argument("--candidate-score", choices=CANDIDATE_SCORES, default=None,
                     help="class (the run's default, OS-TOG's): each angle's softmax score; grasp (an option): one "
                          "candidate per RoI at its best angle, scored 1 - P(invalid)")
     ap.add_argument("--out", help="folder for grasp_detector_summary.json (grasp_detector_summary_grasp.json "

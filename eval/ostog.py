@@ -143,6 +143,7 @@ def affcorrs_setup(extractor: str, preset: str, overrides: Sequence[str] = (), m
 def add_model_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
     """The options every OS-TOG command shares (sub-model workdirs and thresholds);
     ``required=False`` where a command can stand in for some sub-models (it checks itself)."""
+    from jaxtog.models.grasp_rcnn import CANDIDATE_SCORES
     ap.add_argument("--segmenter", required=required, help="class-agnostic Mask R-CNN workdir (train.segmenter)")
     ap.add_argument("--matcher", required=required, help="object matcher workdir (train.matcher)")
     ap.add_argument("--grasp-detector", required=required, help="oriented grasp detector workdir (train.grasp_detector)")
@@ -153,7 +154,7 @@ def add_model_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
                     help="AffCorrsConfig override (as eval.umd_i --set)")
     ap.add_argument("--segment-threshold", type=float, default=None, help="default 0.9 (OS-TOG)")
     ap.add_argument("--grasp-threshold", type=float, default=None, help="default 0.5 (OS-TOG)")
-    ap.add_argument("--grasp-candidate-score", choices=("class", "grasp"), default=None,
+    ap.add_argument("--grasp-candidate-score", choices=CANDIDATE_SCORES, default=None,
                     help="class (default, OS-TOG's): each angle's softmax score; grasp (an option): one "
                          "candidate per RoI at its best angle, scored 1 - P(invalid)")
     ap.add_argument("--max-match-distance", type=float, default=None,

@@ -41,6 +41,7 @@ import numpy as np
 from eval.sim_sources import GraspSource, rate, register_source
 from jaxtog.data.io import DatasetError, MissingFileError
 from jaxtog.geometry import grasp_centres_in
+from jaxtog.models.grasp_rcnn import CANDIDATE_SCORES
 from sim import json_values as jv
 from sim import trial_data as td
 
@@ -59,7 +60,7 @@ def run_settings(run: str | Path) -> dict:
         for key in ("extractor", "affcorrs_preset"):
             if key in settings:
                 jv.text(settings[key], "", key=key)
-        if settings.get("grasp_candidate_score") not in (None, "class", "grasp"):
+        if settings.get("grasp_candidate_score") not in (None, *CANDIDATE_SCORES):
             raise DatasetError(f"{spec}: grasp_candidate_score must be \"class\" or \"grasp\", "
                                f"got {settings['grasp_candidate_score']!r}")
         for key in ("segment_threshold", "grasp_threshold"):
