@@ -13,7 +13,8 @@ score >= 0.5) with GroupNorm (from scratch). OS-TOG trained on Cornell with 400 
 crops, +-25 px shifts and flips for 5 epochs from ImageNet weights; here whole images are
 fitted to 480 x 640 with flips and colour jitter, and the optimiser is the one GSMR-CNN's
 recipe A/B chose on the same detector core from scratch (AdamW 2e-4, weight decay 0.05,
-clip 5, 200 warm-up steps; see ``segmenter_default``). Not A/B-tested on this model: a
+clip 5, 200 warm-up steps; the model switches, schedule and optimiser are
+``segmenter_default``'s). Not A/B-tested on this model: a
 starting point. (Until 2026-12-24 it was SGD 0.02 with 500 warm-up steps: GA 70.0 % after
 1,217 steps, H100.)
 
@@ -21,31 +22,19 @@ The four speed switches that keep the function are on (:data:`jaxtog.models.dete
 EXACT_SPEED_SWITCHES`; 1.23x for GSMR-CNN's ResNet-50 step on an H200); ``tiny`` keeps the
 reference implementations.
 """
-from jaxtog.models.detector import EXACT_SPEED_SWITCHES
+from train.configs import segmenter_default
 
 
 def get_config() -> dict:
-    return {
-        "model": {"backbone": "resnet50", "norm": "group", "image_size": (480, 640), "dtype": "bfloat16",
-                  **EXACT_SPEED_SWITCHES},
-        "data": {                        # jaxtog.data.detection_batches.DetectionExampleConfig
-            "max_grasps": 100,
-            "augment": {"flip_lr": 0.5, "flip_ud": 0.5, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2,
-                        "hue": 0.02},
-        },
-        "dataset": {
-            "root": None,                # None: sim.default_data.default_dataset(); --data DIR
-            "train_split": None,         # OCID layout: data_split file; None: training_0 or the only training*.txt
-            "format": "auto",            # auto | ocid | cornell
-            "folds": 5, "test_fold": 0,  # Cornell: image-wise folds, the test fold held out
-        },
-        "train": {
-            "steps": 4000, "batch_size": 16, "seed": 0, "log_every": 50, "checkpoint_every": 1000,
-            "keep_checkpoints": 2, "workers": 14, "prefetch": "process", "max_train_seconds": None,
-            "decode_cache": True,
-        },
-        "optim": {
-            "name": "adamw", "lr": 2e-4, "weight_decay": 0.05, "clip_norm": 5.0, "warmup_steps": 200,
-            "decay_at": 0.8, "decay_factor": 0.1,
-        },
+    c = segmenter_default.get_config()   # the same model switches, schedule and optimiser
+    c["data"] = {                        # jaxtog.data.detection_batches.DetectionExampleConfig
+        "max_grasps": 100,
+        "augment": {"flip_lr": 0.5, "flip_ud": 0.5, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2,
+                    "hue": 0.02},
     }
+    c["dataset"].update(
+        train_split=None,                # OCID layout: data_split file; None: training_0 or the only training*.txt
+        format="auto",                   # auto | ocid | cornell
+        folds=5, test_fold=0,            # Cornell: image-wise folds, the test fold held out
+    )
+    return c
