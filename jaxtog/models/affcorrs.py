@@ -475,15 +475,19 @@ def encode_targets(extractor, images: np.ndarray, fg: np.ndarray, config: AffCor
     """
     fg = np.asarray(fg, bool)
     desc, embed = extractor.describe(images, fg)
-    b, g, _, d = desc.shape
-    fgc = cell_masks(fg, g)
-    flat = prepare(desc, config)
-    cents, cvalid, labels = target_clusters(key, flat, fgc.reshape(b, -1), config.k_target,
-                                            config.k_target_bg, config.kmeans_iters,
-                                            strict=config.strict_mask, tol=config.kmeans_tol,
-                                            init=config.kmeans_init)
+    cents, cvalid, labels = target_cells(key, desc, fg, config)
     return {"cents": cents, "cvalid": cvalid, "labels": labels, "image": jnp.asarray(images),
             "fg": jnp.asarray(fg), "embed": embed}
+
+
+def target_cells(key: jax.Array, desc: jnp.ndarray, fg: np.ndarray, config: AffCorrsConfig):
+    """The target's clusters from its raw descriptor grid ``desc [B, g, g, D]`` and pixel
+    foreground ``fg [B, S, S]``: :func:`target_clusters` on the unit descriptors and the
+    foreground cells (``encode_targets`` after the extractor)."""
+    b, g = desc.shape[:2]
+    return target_clusters(key, prepare(desc, config), cell_masks(fg, g).reshape(b, -1), config.k_target,
+                           config.k_target_bg, config.kmeans_iters, strict=config.strict_mask,
+                           tol=config.kmeans_tol, init=config.kmeans_init)
 
 
 def target_slice(tgt: dict, i: int) -> dict:
