@@ -28,7 +28,8 @@ of the object (not the whole, not empty: those transfer nothing). For each, afte
 Each row also says whether the pieces, chained, give the stage's region bit for bit
 (``pieces_give_the_stage``): the pieces timed are the stage's.
 
-``--profile DIR`` writes a ``jax.profiler`` trace of ``--repeats`` more ``stage`` calls.
+``--profile DIR`` writes a ``jax.profiler`` trace of ``--repeats`` more ``stage`` calls of
+the first case and prints what the device did per call (:func:`device_summary`).
 Prints the table and one JSON line.
 """
 from __future__ import annotations
@@ -37,6 +38,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -128,6 +130,37 @@ def bench(ostog, cases, warmup: int, repeats: int) -> list[dict[str, Any]]:
     return rows
 
 
+def device_summary(trace_dir: str, calls: int, top: int = 12) -> dict[str, Any]:
+    """What the device did per stage call in a trace of ``calls`` calls: kernel count,
+    busy and span (:func:`eval.profile_summary.busy_and_span`) of the stream lines, host to
+    device / device to host copies, and the XLA modules (each jitted function run) by
+    total time. Empty where the trace has no device lines (the CPU)."""
+    import collections
+    from eval.profile_summary import busy_and_span, read_trace
+    events = [e for e in read_trace(Path(trace_dir)) if e["process"].startswith("/device:")]
+    kernels = [e for e in events if "Stream" in e["thread"]]
+    copies = [e for e in kernels if "memcpy" in e["name"].lower()]
+    modules = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        if "XLA Modules" in e["thread"]:
+            name = str((e["args"] or {}).get("long_name") or e["name"]).split("(")[0]
+            modules[name][0] += 1
+            modules[name][1] += e["dur_us"]
+    busy, span = busy_and_span([(e["ts"], e["dur_us"]) for e in kernels])
+    order = sorted(modules.items(), key=lambda kv: -kv[1][1])[:top]
+    return {"calls": calls, "kernels_per_call": len(kernels) / calls, "copies_per_call": len(copies) / calls,
+            "busy_ms_per_call": busy / 1e3 / calls, "span_ms_per_call": span / 1e3 / calls,
+            "modules": [{"name": n, "runs_per_call": c / calls, "ms_per_call": t / 1e3 / calls} for n, (c, t) in order]}
+
+
+def format_device_summary(d: dict[str, Any]) -> str:
+    lines = [f"device per stage call: {d['kernels_per_call']:.0f} kernels ({d['copies_per_call']:.0f} copies), "
+             f"busy {d['busy_ms_per_call']:.2f} ms of a {d['span_ms_per_call']:.2f} ms span",
+             "  XLA modules (runs, ms per call):"]
+    lines += [f"    {m['name'][:60]:60s} {m['runs_per_call']:5.1f} {m['ms_per_call']:7.3f}" for m in d["modules"]]
+    return "\n".join(lines)
+
+
 PIECES = ("stage", "magnify", "resize", "describe", "clusters", "scores_crf", "scores", "paste")
 
 
@@ -155,7 +188,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cases < 1 or args.repeats < 1 or args.warmup < 0:
         ap.error("--cases and --repeats must be >= 1, --warmup >= 0")
-    from pathlib import Path
     import jax
     from eval.ostog import affcorrs_setup
     from eval.ostog_tables import TruthSegmenter, no_embedding, no_grasps
@@ -170,6 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   segment_threshold=0.0, max_segments=64)
     cases = part_cases(args.data, args.split, db, args.cases)
     rows = bench(ostog, cases, args.warmup, args.repeats)
+    summary = None
     device = str(jax.devices()[0].device_kind)
     print(format_rows(rows, device))
     if args.profile:
@@ -180,13 +213,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         seg = next(i for i, m in enumerate(scene.segments.masks) if np.array_equal(m, truth.masks[k]))
         region = reference_mask(db, obj, task)
         ostog.region(scene, seg, obj, region, 0)
-        with jax.profiler.trace(args.profile):
+        with jax.profiler.trace(args.profile, create_perfetto_trace=True):
             for _ in range(args.repeats):
                 ostog.transfer.forget_targets()
                 ostog.region(scene, seg, obj, region, 0)
+        summary = device_summary(args.profile, args.repeats)
         print(f"profile: {args.profile}")
+        if summary["kernels_per_call"]:
+            print(format_device_summary(summary))
     print(json.dumps({"device": device, "preset": args.affcorrs_preset, "overrides": args.affcorrs_set,
-                      "warmup": args.warmup, "repeats": args.repeats, "rows": rows}))
+                      "warmup": args.warmup, "repeats": args.repeats, "rows": rows, "profile": summary}))
     return 0
 
 
