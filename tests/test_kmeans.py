@@ -97,3 +97,26 @@ def test_random_init_converges_and_unknown_init_is_refused(toy):
     np.testing.assert_allclose(again, cents, atol=1e-5)
     with pytest.raises(ValueError, match="init"):
         cosine_kmeans(jax.random.PRNGKey(1), x, valid, k=K, init="kmeans++")
+
+
+@pytest.mark.parametrize("iters", [1, 2, 5, 300])
+def test_loop_rounds_of_several_steps_change_no_bit(monkeypatch, iters):
+    """The seeding loop unrolled and the Lloyd loop run several gated steps a round (fewer
+    GPU loop rounds): the same centroids and labels, bit for bit, as one step a round, also
+    where the iteration budget ends inside a round and on data that needs many iterations."""
+    from jaxtog.models import kmeans as km
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((200, 16)).astype(np.float32)
+    valid = rng.random(200) < 0.7
+    key = jax.random.PRNGKey(5)
+
+    def run():
+        return [np.asarray(a) for a in km._kmeans_one(key, x, valid, 12, iters, 128, 1e-6)]
+
+    rounds = run()
+    monkeypatch.setattr(km, "SEED_UNROLL", 1)
+    monkeypatch.setattr(km, "LLOYD_STEPS_PER_ROUND", 1)
+    single = run()
+    assert km.SEED_UNROLL == 1
+    for a, b in zip(rounds, single):
+        np.testing.assert_array_equal(a, b)

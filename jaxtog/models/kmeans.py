@@ -6,6 +6,11 @@ their centroid -- runs in JAX with at most ``iters`` Lloyd iterations (stopping 
 the summed squared centroid shift is at most ``tol``, as fast-pytorch-kmeans, AffCorrs'
 k-means, does) so that a batch of point sets of one padded size compiles once. Point sets have different sizes: ``valid``
 marks the real points, and a cluster that ends with no member is reported invalid.
+
+Both loops take several steps a round (:data:`SEED_UNROLL`, :data:`LLOYD_STEPS_PER_ROUND`):
+on a GPU a loop round costs launches and, for the Lloyd loop, a read-back of its
+condition, and OS-TOG's transfer runs two k-means with 79 seeding steps each per scene.
+The results are the same bits as one step a round (``tests/test_kmeans.py``).
 """
 from __future__ import annotations
 
@@ -15,6 +20,10 @@ import jax
 import jax.numpy as jnp
 
 _TINY = 1e-12
+# Loop steps per round of the two loops: k-means++'s k - 1 seeding steps and the Lloyd
+# iterations (those stop early, so extra steps in a round are gated off and change nothing).
+SEED_UNROLL = 4
+LLOYD_STEPS_PER_ROUND = 4
 
 
 def l2_normalize(x: jnp.ndarray, axis: int = -1) -> jnp.ndarray:
@@ -44,7 +53,9 @@ def _plus_plus_init(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int) 
         cents = cents.at[i].set(x[j])
         return cents, jnp.maximum(best, x @ x[j])
 
-    cents, _ = jax.lax.fori_loop(1, k, body, (cents, best))
+    # Unrolled by SEED_UNROLL: the same steps in the same order (same bits), but on a GPU
+    # each loop round costs a launch and a condition read-back, and there are k - 1 rounds.
+    cents, _ = jax.lax.fori_loop(1, k, body, (cents, best), unroll=SEED_UNROLL)
     return cents
 
 
@@ -98,16 +109,25 @@ def _kmeans_one(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int, iter
     else:
         # Under vmap the loop runs until every set has converged; a converged set's
         # centroids are a fixed point of the step, so the extra steps leave them alone.
-        def cond(carry):
-            i, _, shift = carry
+        def going(i, shift):
             return (i < iters) & (shift > tol)
 
-        def body(carry):
-            i, c, _ = carry
+        def one(carry):
+            # A step taken only while the loop would still run, so a round of several
+            # steps ends where one step a round would (same iterations, same bits).
+            i, c, shift = carry
+            on = going(i, shift)
             new = step(c)
-            return i + 1, new, jnp.sum(jnp.square(new - c))
+            return (i + on.astype(i.dtype), jnp.where(on, new, c),
+                    jnp.where(on, jnp.sum(jnp.square(new - c)), shift))
 
-        _, cents, _ = jax.lax.while_loop(cond, body, (0, cents, jnp.asarray(jnp.inf, x.dtype)))
+        def body(carry):
+            for _ in range(LLOYD_STEPS_PER_ROUND):
+                carry = one(carry)
+            return carry
+
+        _, cents, _ = jax.lax.while_loop(lambda c: going(c[0], c[2]), body,
+                                         (jnp.asarray(0, jnp.int32), cents, jnp.asarray(jnp.inf, x.dtype)))
     labels = jnp.argmax(full_x @ cents.T, axis=1)
     counts = (jax.nn.one_hot(labels, k, dtype=jnp.int32) * full_valid[:, None]).sum(0)
     return cents, jnp.where(full_valid, labels, -1), counts > 0
