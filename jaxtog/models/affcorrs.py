@@ -154,15 +154,30 @@ def target_clusters(key: jax.Array, desc: jnp.ndarray, fg: jnp.ndarray, k_fg: in
       centroids ``[B, k_fg, D]``, cluster validity ``[B, k_fg]``, labels ``[B, P] int32``
       in ``0..k_fg`` (``k_fg`` = background).
     """
+    fg_host = np.asarray(fg, bool)     # the point budgets are static: one read-back for both
+    return _target_clusters(key, desc, jnp.asarray(fg_host), k_fg, k_bg, iters, strict, tol, init,
+                            point_budget(fg_host), point_budget(background_sample(fg_host)))
+
+
+def background_sample(fg):
+    """The background cells AffCorrs fits its background clusters on: every 8th one
+    (``fg [B, P] bool``, numpy or jnp)."""
+    xp = np if isinstance(fg, np.ndarray) else jnp
+    return (~fg) & (xp.arange(fg.shape[1]) % 8 == 0)
+
+
+@partial(jax.jit, static_argnames=("k_fg", "k_bg", "iters", "strict", "tol", "init", "fg_points", "bg_points"))
+def _target_clusters(key, desc, fg, k_fg: int, k_bg: int, iters: int, strict: bool, tol: float, init: str,
+                     fg_points: int, bg_points: int):
+    """:func:`target_clusters` on the device in one call, its k-means budgets given."""
     kf, kb = jax.random.split(key)
-    cents, labels_fg, valid = cosine_kmeans(kf, desc, fg, k=k_fg, iters=iters, max_points=point_budget(fg),
+    cents, labels_fg, valid = cosine_kmeans(kf, desc, fg, k=k_fg, iters=iters, max_points=fg_points,
                                             tol=tol, init=init)
     if strict:
         labels = jnp.where(fg, labels_fg, k_fg)
         return cents, valid, labels
-    # AffCorrs fits the background on every 8th background descriptor.
-    sub = (~fg) & (jnp.arange(fg.shape[1]) % 8 == 0)
-    bg_cents, _, bg_valid = cosine_kmeans(kb, desc, sub, k=k_bg, iters=iters, max_points=point_budget(sub),
+    sub = background_sample(fg)
+    bg_cents, _, bg_valid = cosine_kmeans(kb, desc, sub, k=k_bg, iters=iters, max_points=bg_points,
                                           tol=tol, init=init)
     sim_fg = jnp.where(valid[:, None, :], jnp.einsum("bpd,bkd->bpk", desc, cents), -jnp.inf)
     sim_bg = jnp.where(bg_valid[:, None, :], jnp.einsum("bpd,bkd->bpk", desc, bg_cents), -jnp.inf)
