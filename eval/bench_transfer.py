@@ -81,6 +81,14 @@ def part_cases(data: str, split: str, db, count: int) -> list[tuple[str, Any, in
     return cases
 
 
+def case_scene(ostog, truth, k: int):
+    """``(scene analysis, segment index)``: the image analysed with the ground-truth segments
+    (``ostog.segment`` is a :class:`eval.ostog_tables.TruthSegmenter`) and instance ``k``'s."""
+    ostog.segment.show(truth)
+    scene = ostog.analyse(truth.image)
+    return scene, next(i for i, m in enumerate(scene.segments.masks) if np.array_equal(m, truth.masks[k]))
+
+
 def bench(ostog, cases, warmup: int, repeats: int) -> list[dict[str, Any]]:
     """The per-piece medians (module docstring) of each case."""
     import dataclasses
@@ -94,10 +102,8 @@ def bench(ostog, cases, warmup: int, repeats: int) -> list[dict[str, Any]]:
     db = ostog.database
     rows = []
     for key, truth, k, obj, task in cases:
-        ostog.segment.show(truth)
-        scene = ostog.analyse(truth.image)
-        seg = next(i for i, m in enumerate(scene.segments.masks) if np.array_equal(m, truth.masks[k]))
-        ref_region = reference_mask(ostog.database, obj, task)
+        scene, seg = case_scene(ostog, truth, k)
+        ref_region = reference_mask(db, obj, task)
 
         def stage():
             tr.forget_targets()
@@ -111,7 +117,6 @@ def bench(ostog, cases, warmup: int, repeats: int) -> list[dict[str, Any]]:
         ms["resize"] = timed(lambda: ac.resize_crop(crop, crop_mask[None].astype(bool), ext.size), warmup, repeats)
         ms["describe"] = timed(lambda: ext.describe(img[None], fg), warmup, repeats)
         desc, _ = ext.describe(img[None], fg)
-
         ms["clusters"] = timed(lambda: ac.target_cells(aff.key, desc, fg, config), warmup, repeats)
         tgt = ac.target_slice(aff.encode_target(crop, crop_mask), 0)
         r = ostog.reference(obj)                  # the pipeline's reference crop, turn 0
@@ -120,6 +125,7 @@ def bench(ostog, cases, warmup: int, repeats: int) -> list[dict[str, Any]]:
         ms["scores_crf"] = timed(lambda: ac.transfer_onto_target(one, tgt, config), warmup, repeats)
         ms["scores"] = timed(lambda: ac.transfer_onto_target(one, tgt, no_crf), warmup, repeats)
         prob = np.asarray(ac.transfer_onto_target(one, tgt, config)[0])
+
         def paste():
             return t.to_source(ac.paste_back(prob, crop.shape[:2])) & seg_mask
 
@@ -208,9 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.profile:
         _, truth, k, obj, task = cases[0]
         from jaxtog.database import reference_mask
-        ostog.segment.show(truth)
-        scene = ostog.analyse(truth.image)
-        seg = next(i for i, m in enumerate(scene.segments.masks) if np.array_equal(m, truth.masks[k]))
+        scene, seg = case_scene(ostog, truth, k)
         region = reference_mask(db, obj, task)
         ostog.region(scene, seg, obj, region, 0)
         with jax.profiler.trace(args.profile, create_perfetto_trace=True):
