@@ -13,6 +13,9 @@
 # candidate per RoI scored 1 - P(invalid); an option, not OS-TOG's scoring).
 # FAMILIES (default "segmenter grasp_detector"): train and evaluate only these, e.g. one per
 # call where machines are often taken back mid-call (the dataset is rendered once per machine).
+# SELECTION=N: also render a selection set (N scenes, seed 2, never the test seeds 0/1's
+# validation split) and evaluate the grasp detector on its validation split with both candidate
+# scorings, the reading that may choose the default scoring (the test-split A/B is an ablation).
 set -uo pipefail
 SCENES=${1:-1000}; MAXS=${2:-190,110}; CONFIG=${3:-default}; STEPS=${4:-4000}; NEVAL=${5:-200}
 # On 2026-12-24 (H100) 130 s each gave the segmenter 244 steps and a 17 % recall, the
@@ -50,6 +53,16 @@ EOF
   # the same weights with one candidate per RoI scored 1 - P(invalid): an option, not OS-TOG's
   [ "$FAMILY" = grasp_detector ] && python -m eval.grasp_detector --workdir "$WD" --max-images "$NEVAL" \
       --candidate-score grasp --out "$OUT" 2>&1 | quiet | tail -6
+  if [ "$FAMILY" = grasp_detector ] && [ -n "${SELECTION:-}" ]; then
+    SEL=/tmp/ostog_sel$SELECTION
+    [ -f "$SEL/COMPLETE" ] || python -m sim.make_dataset --out "$SEL" --scenes "$SELECTION" --seed 2 --workers 16 \
+        --no-progress 2>&1 | quiet | tail -1
+    for SCORE in class grasp; do
+      python -m eval.grasp_detector --workdir "$WD" --data "$SEL" --candidate-score $SCORE \
+          --out "$OUT/selection" 2>&1 | quiet | tail -5
+    done
+    stamp "grasp_detector on the selection set ($SELECTION scenes, seed 2)"
+  fi
   stamp "$FAMILY evaluated"
 done
 echo
