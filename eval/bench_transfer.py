@@ -49,12 +49,13 @@ def timed(fn: Callable[[], Any], warmup: int, repeats: int) -> float:
     import jax
     for _ in range(warmup):
         jax.block_until_ready(fn())
+    from eval.bench_components import spread
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return float(np.median(ts))
+        ts.append(time.perf_counter() - t0)
+    return spread(ts)["median_ms"]
 
 
 def part_cases(data: str, split: str, db, count: int) -> list[tuple[str, Any, int, str, str]]:

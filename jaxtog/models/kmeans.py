@@ -107,8 +107,8 @@ def _kmeans_one(key: jax.Array, x: jnp.ndarray, valid: jnp.ndarray, k: int, iter
     if tol <= 0:
         cents = jax.lax.fori_loop(0, iters, lambda _, c: step(c), cents)
     else:
-        # Under vmap the loop runs until every set has converged; a converged set's
-        # centroids are a fixed point of the step, so the extra steps leave them alone.
+        # Under vmap the loop runs until every set has converged; each step is gated on
+        # its own set's condition, so a converged set's centroids are left alone.
         def going(i, shift):
             return (i < iters) & (shift > tol)
 
